@@ -1,0 +1,38 @@
+"""MJX scenes: robots, parametric grippers, props, batched models and the Cartesian controller.
+
+`envs` knows nothing of policies. Public entry points: `GRIPPERS`, `GripperSpec`, `ROBOTS`,
+`make_model`, `batch_models`, `batched`, and the controller in `envs.controller`.
+
+Importing `envs` adds ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` unless the
+user set that flag: with XLA's CPU fusion emitters on, any loop around `mjx.step` (a scan
+over control steps, `lax.map` over envs) ran 30-60x slower on CPU here, growing with the
+depth of the kinematic chain (measured in `results/cpu_physics.json`). The flag has to be in
+place before JAX creates its CPU backend; it has no effect on GPU.
+"""
+
+import os as _os
+
+if "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", ""):
+    _os.environ["XLA_FLAGS"] = (
+        _os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
+    ).strip()
+
+from envs.grippers import BASE_GRIPPER, GRIPPERS, GripperSpec, get_gripper
+from envs.robots import ROBOTS, RobotSpec, dh_flange_pose, get_robot
+from envs.scene import OBJECTS, TASKS, SceneOptions, make_model, scene_ids
+
+__all__ = [
+    "BASE_GRIPPER",
+    "GRIPPERS",
+    "GripperSpec",
+    "OBJECTS",
+    "ROBOTS",
+    "RobotSpec",
+    "SceneOptions",
+    "TASKS",
+    "dh_flange_pose",
+    "get_gripper",
+    "get_robot",
+    "make_model",
+    "scene_ids",
+]

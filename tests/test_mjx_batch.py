@@ -1,0 +1,74 @@
+"""One batched `mjx.Model` over all Franka grippers vs C MuJoCo, and vmap vs lax.map."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from envs import make_model
+from envs.batching import batch_models, batched, model_slice
+from envs.sim import initial_data
+from mujoco import mjx
+
+GRIPPERS_FRANKA = ["G0", "G1", "G2", "G3", "G4", "G5"]
+N_STEPS = 5
+# float32 MJX vs float64 C MuJoCo over 5 steps of an arm with the block resting on the
+# table (active contacts): differences are rounding-level, ~1e-6 rad / m.
+QPOS_TOL = 2e-5
+QVEL_TOL = 2e-3
+
+
+@pytest.fixture(scope="module")
+def franka_batch():
+    models = [make_model("franka", g) for g in GRIPPERS_FRANKA]
+    bm, axes = batch_models(models)
+    d0 = initial_data(models)
+    rng = np.random.default_rng(0)
+    qvel = rng.normal(0.0, 0.2, size=(len(models), models[0].nv)).astype(np.float32)
+    qvel[:, 7:] = 0.0  # fingers (coupled by an equality, at their limit) and object at rest
+    d0 = d0.replace(qvel=jnp.asarray(qvel))
+    return models, bm, axes, d0
+
+
+def test_static_leaves_are_shared_and_gripper_leaves_batched(franka_batch):
+    models, bm, axes, _ = franka_batch
+    assert axes.geom_size == 0 and axes.body_mass == 0 and axes.jnt_range == 0
+    assert axes.opt is None or jax.tree_util.tree_leaves(axes.opt) == []
+    assert bm.geom_size.shape == (len(models), models[0].ngeom, 3)
+    g3 = model_slice(bm, axes, 3)
+    np.testing.assert_allclose(np.asarray(g3.geom_size), models[3].geom_size, rtol=1e-6)
+
+
+def test_structure_mismatch_is_a_clear_error():
+    with pytest.raises(ValueError, match="differs from model 0 in static fields"):
+        batch_models([make_model("franka", "G0"), make_model("franka", "G0", object="banana")])
+
+
+def test_batched_step_matches_c_mujoco_and_compiles_once(franka_batch):
+    models, bm, axes, d0 = franka_batch
+    traces = []
+
+    def run(m, d):
+        traces.append(1)
+        return jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d, None, length=N_STEPS)[0]
+
+    results = {}
+    for mode in ("vmap", "map"):
+        f = jax.jit(lambda d, mode=mode: batched(run, (axes, 0), mode=mode)(bm, d))
+        out = f(d0)
+        out = f(d0.replace(time=d0.time))  # second call: no new trace
+        results[mode] = jax.device_get(out)
+    assert len(traces) == 2  # one trace per mode, covering all six grippers
+
+    for i, m in enumerate(models):
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        d.qvel[:] = np.asarray(d0.qvel[i], dtype=np.float64)
+        mujoco.mj_forward(m, d)
+        for _ in range(N_STEPS):
+            mujoco.mj_step(m, d)
+        for mode, out in results.items():
+            np.testing.assert_allclose(out.qpos[i], d.qpos, atol=QPOS_TOL, err_msg=f"{mode} {i}")
+            np.testing.assert_allclose(out.qvel[i], d.qvel, atol=QVEL_TOL, err_msg=f"{mode} {i}")
+    np.testing.assert_allclose(results["vmap"].qpos, results["map"].qpos, atol=1e-6)

@@ -17,6 +17,14 @@ if "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", ""):
         _os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
     ).strip()
 
+import contextlib as _contextlib
+import io as _io
+
+# mujoco.mjx prints "Failed to import warp" to stdout when the optional MJX-Warp backend is
+# absent (it is not used here); keep that out of the entry points' output.
+with _contextlib.redirect_stdout(_io.StringIO()):
+    from mujoco import mjx as _mjx  # noqa: F401
+
 from envs.grippers import BASE_GRIPPER, GRIPPERS, GripperSpec, get_gripper
 from envs.robots import ROBOTS, RobotSpec, dh_flange_pose, get_robot
 from envs.scene import OBJECTS, TASKS, SceneOptions, make_model, scene_ids

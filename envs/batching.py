@@ -26,12 +26,18 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-
 # Keyframes are static in mjx.Model but never read by the physics; configurations differ
 # there (e.g. the open finger width), so a batch drops them: make starting data with
 # `envs.sim.initial_data` from the C models instead.
-_KEYFRAME_FIELDS = ("key_time", "key_qpos", "key_qvel", "key_act", "key_mpos", "key_mquat",
-                    "key_ctrl")
+_KEYFRAME_FIELDS = (
+    "key_time",
+    "key_qpos",
+    "key_qvel",
+    "key_act",
+    "key_mpos",
+    "key_mquat",
+    "key_ctrl",
+)
 
 
 def _drop_keyframes(models: list[mjx.Model]) -> list[mjx.Model]:
@@ -47,7 +53,10 @@ def _fix_hfield_rbound(models: list[mjx.Model]) -> list[mjx.Model]:
     if not all(hasattr(i, "geom_rbound_hfield") for i in impls):
         return models
     rb = np.max(np.stack([np.asarray(i.geom_rbound_hfield) for i in impls]), axis=0)
-    return [m.replace(_impl=i.replace(geom_rbound_hfield=rb)) for m, i in zip(models, impls)]
+    return [
+        m.replace(_impl=i.replace(geom_rbound_hfield=rb))
+        for m, i in zip(models, impls, strict=False)
+    ]
 
 
 def _static_differences(a: mjx.Model, b: mjx.Model) -> list[str]:
@@ -92,8 +101,11 @@ def batch_models(models: Sequence[mujoco.MjModel]) -> tuple[mjx.Model, mjx.Model
         raise ValueError("models must be a non-empty sequence of mujoco.MjModel")
     sizes = ("nq", "nv", "nu", "nbody", "njnt", "ngeom", "nsite", "npair", "neq", "ntendon")
     for i, m in enumerate(models[1:], start=1):
-        diff = [f"{s} {getattr(models[0], s)} vs {getattr(m, s)}" for s in sizes
-                if getattr(m, s) != getattr(models[0], s)]
+        diff = [
+            f"{s} {getattr(models[0], s)} vs {getattr(m, s)}"
+            for s in sizes
+            if getattr(m, s) != getattr(models[0], s)
+        ]
         if diff:
             raise ValueError(
                 f"model {i} differs from model 0 in static fields (sizes: {', '.join(diff)}): "
@@ -130,7 +142,8 @@ def model_slice(batched_model: mjx.Model, in_axes: mjx.Model, index: int) -> mjx
     leaves, treedef = jax.tree_util.tree_flatten(batched_model)
     axes = jax.tree_util.tree_flatten(in_axes, is_leaf=lambda x: x is None)[0]
     return jax.tree_util.tree_unflatten(
-        treedef, [leaf if ax is None else leaf[index] for leaf, ax in zip(leaves, axes)]
+        treedef,
+        [leaf if ax is None else leaf[index] for leaf, ax in zip(leaves, axes, strict=False)],
     )
 
 
@@ -174,13 +187,15 @@ def batched(fn: Callable, in_axes: int | None | tuple = 0, *, mode: str | None =
         if (mode or default_mode()) == "vmap":
             return jax.vmap(fn, in_axes=axes)(*args)
         flat, treedefs, flat_axes = [], [], []
-        for a, ax in zip(args, axes):
+        for a, ax in zip(args, axes, strict=False):
             leaves, td = jax.tree_util.tree_flatten(a)
             flat.append(leaves)
             treedefs.append(td)
             flat_axes.append(_flat_axes(a, ax))
         mapped = [
-            leaf for leaves, axs in zip(flat, flat_axes) for leaf, ax in zip(leaves, axs)
+            leaf
+            for leaves, axs in zip(flat, flat_axes, strict=False)
+            for leaf, ax in zip(leaves, axs, strict=False)
             if ax == 0
         ]
         if not mapped:
@@ -189,10 +204,14 @@ def batched(fn: Callable, in_axes: int | None | tuple = 0, *, mode: str | None =
         def body(xs):
             it = iter(xs)
             rebuilt = []
-            for leaves, axs, td in zip(flat, flat_axes, treedefs):
+            for leaves, axs, td in zip(flat, flat_axes, treedefs, strict=False):
                 rebuilt.append(
                     jax.tree_util.tree_unflatten(
-                        td, [next(it) if ax == 0 else leaf for leaf, ax in zip(leaves, axs)]
+                        td,
+                        [
+                            next(it) if ax == 0 else leaf
+                            for leaf, ax in zip(leaves, axs, strict=False)
+                        ],
                     )
                 )
             return fn(*rebuilt)

@@ -153,7 +153,10 @@ def banana_mjcf(pos, name: str = "banana") -> tuple[str, ObjectInfo]:
             f'<geom name="{gname}" type="capsule" size="{r}" fromto="{x0} {y0} 0 {x1} {y1} 0" '
             f'mass="{BANANA_MASS / 3:.6g}" rgba="0.95 0.85 0.2 1"/>'
         )
-    xml = f'<body name="{name}" pos="{_fmt(pos)}"><freejoint name="{name}_free"/>{"".join(geoms)}</body>'
+    xml = (
+        f'<body name="{name}" pos="{_fmt(pos)}"><freejoint name="{name}_free"/>'
+        f"{''.join(geoms)}</body>"
+    )
     return xml, ObjectInfo(name, tuple(names), 2 * r, 2 * r, r)
 
 
@@ -182,8 +185,11 @@ def teapot_mjcf(pos, name: str = "teapot") -> tuple[str, ObjectInfo]:
         f"</body>"
     )
     info = ObjectInfo(
-        name, (f"{name}_body", f"{name}_post", f"{name}_spout"), 2 * post_half[1],
-        2 * body_half[2], body_half[2],
+        name,
+        (f"{name}_body", f"{name}_post", f"{name}_spout"),
+        2 * post_half[1],
+        2 * body_half[2],
+        body_half[2],
     )
     return xml, info
 

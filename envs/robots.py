@@ -35,6 +35,8 @@ class RobotSpec:
       payload: rated payload (kg).
       max_tool_mass: heaviest gripper we mount (kg); leaves payload for objects and
         dynamic loads (our choice, see README).
+      base_pos: world position of the robot base (m); the Kuka stands back so that the
+        shared task layout (objects around x = 0.5 m) sits mid-reach for it too.
       mount_yaw: rotation of the gripper about the flange z axis (rad), chosen so that the
         tool frame at ``home`` is the same on every arm (x along world x, z down; the
         fingers close along world y), as the Franka hand's -pi/4 mount does at the ready
@@ -55,6 +57,7 @@ class RobotSpec:
     payload: float
     max_tool_mass: float
     mount_yaw: float
+    base_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @property
     def n_joints(self) -> int:
@@ -112,17 +115,19 @@ KUKA = RobotSpec(
     ),
     flange_d=0.126,
     joint_range=tuple((-math.radians(v), math.radians(v)) for v in _KUKA_LIMIT),
-    # Flange pointing down at (0.45, 0, 0.59); with mount_yaw = pi the tool frame then
-    # equals the Franka's at its ready pose (x along world x, z down; see tests).
+    # Flange pointing down at (0.45, 0, 0.59) in the base frame; with mount_yaw = pi the tool
+    # frame then equals the Franka's at its ready pose (x along world x, z down; see tests).
     home=(0.0, 0.13035009, 0.0, -1.59211937, 0.0, 1.41912319, 0.0),
     kp=(2000.0,) * 7,
-    kv=(100.0,) * 7,  # the reference 200 lagged 5.5 mm at 10 cm/s; 100 is near critical
+    # The reference kv 200 lagged 5.5 mm at 10 cm/s; 100 is about critical.
+    kv=(100.0,) * 7,
     torque_limit=(320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0),
     link_mass=(5.76, 6.35, 3.5, 3.5, 3.5, 1.8, 1.2),
     armature=0.1,
     payload=14.0,
     max_tool_mass=7.0,
     mount_yaw=PI,
+    base_pos=(-0.15, 0.0, 0.0),
 )
 
 ROBOTS: dict[str, RobotSpec] = {r.name: r for r in (FRANKA, KUKA)}
@@ -158,7 +163,10 @@ def _trans(x: float, y: float, z: float) -> np.ndarray:
 
 
 def dh_flange_pose(robot: str | RobotSpec, q) -> np.ndarray:
-    """Homogeneous flange pose [4, 4] in the base frame, straight from the DH table."""
+    """Homogeneous flange pose [4, 4] in the base frame, straight from the DH table.
+
+    The world pose adds ``RobotSpec.base_pos`` (the base is not rotated).
+    """
     spec = get_robot(robot)
     q = np.asarray(q, dtype=float)
     t = np.eye(4)
@@ -218,12 +226,12 @@ def arm_mjcf(robot: str | RobotSpec, tool_xml: str) -> str:
     xml = []
     for i in range(n):
         pos, quat = frames[i]
+        if i == 0:
+            pos = pos + np.asarray(spec.base_pos)
         child = frames[i + 1][0] if i + 1 < n else flange_pos
         lo, hi = spec.joint_range[i]
         seg_len = float(np.linalg.norm(child))
-        xml.append(
-            f'<body name="link{i + 1}" pos="{_fmt(pos)}" quat="{_fmt(quat)}" gravcomp="1">'
-        )
+        xml.append(f'<body name="link{i + 1}" pos="{_fmt(pos)}" quat="{_fmt(quat)}" gravcomp="1">')
         xml.append(_link_inertial(spec.link_mass[i], 0.5 * child))
         xml.append(
             f'<joint name="joint{i + 1}" type="hinge" axis="0 0 1" range="{lo:.6g} {hi:.6g}"'
@@ -237,9 +245,7 @@ def arm_mjcf(robot: str | RobotSpec, tool_xml: str) -> str:
         else:
             xml.append('<geom class="visual" type="sphere" size="0.055" rgba="0.9 0.9 0.9 1"/>')
     xml.append(f'<site name="flange" pos="{_fmt(flange_pos)}" size="0.01" rgba="1 0 0 1"/>')
-    xml.append(
-        f'<body name="tool" pos="{_fmt(flange_pos)}" quat="{_fmt(tool_quat)}" gravcomp="1">'
-    )
+    xml.append(f'<body name="tool" pos="{_fmt(flange_pos)}" quat="{_fmt(tool_quat)}" gravcomp="1">')
     xml.append(tool_xml)
     xml.append("</body>")
     xml.extend("</body>" for _ in range(n))

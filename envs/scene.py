@@ -141,7 +141,8 @@ def scene_mjcf(
     <light pos="0.5 0 1.5" dir="0 0 -1" directional="true"/>
     <camera name="front" pos="1.4 0 0.7" xyaxes="0 1 0 -0.4 0 0.9"/>
     <geom name="table" type="plane" size="1.0 1.0 0.01" pos="0.4 0 0" rgba="0.75 0.75 0.7 1"/>
-    <geom class="visual" type="cylinder" size="0.08 0.01" pos="0 0 0.01" rgba="0.2 0.2 0.2 1"/>
+    <geom class="visual" type="cylinder" size="0.08 0.01" pos="{_fmt(spec.base_pos)}"
+          rgba="0.2 0.2 0.2 1"/>
     {arm_mjcf(spec, props.gripper_mjcf(g))}
     {"".join(world)}
   </worldbody>
@@ -256,7 +257,9 @@ def scene_ids(m: mujoco.MjModel) -> SceneIds:
         arm_joint=np.array(arm_j),
         arm_qpos=np.array([m.jnt_qposadr[j] for j in arm_j]),
         arm_dof=np.array([m.jnt_dofadr[j] for j in arm_j]),
-        finger_qpos=np.array([m.jnt_qposadr[jid("finger_left")], m.jnt_qposadr[jid("finger_right")]]),
+        finger_qpos=np.array(
+            [m.jnt_qposadr[jid("finger_left")], m.jnt_qposadr[jid("finger_right")]]
+        ),
         arm_act=np.array(
             [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"act{i}") for i in range(1, 8)]
         ),

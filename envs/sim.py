@@ -60,7 +60,7 @@ def cartesian_rollout(
     deltas: jax.Array,
     widths: jax.Array,
     n_substeps: int,
-    config: ControllerConfig = ControllerConfig(),
+    config: ControllerConfig | None = None,
 ) -> tuple[mjx.Data, Trace]:
     """Executes ``deltas`` [T, 6] and ``widths`` [T] through the controller, open loop.
 
@@ -68,6 +68,7 @@ def cartesian_rollout(
     physics steps. Returns the final data and a `Trace` sampled after each control step.
     """
     ids = idx.ids
+    config = config or ControllerConfig()
 
     def step(carry, inp):
         d, cs = carry

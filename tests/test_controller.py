@@ -24,7 +24,7 @@ def test_tracks_a_straight_line(robot, gripper):
     steps = 10
     deltas = np.zeros((steps + 10, 6))
     deltas[:steps, :3] = 0.10 * direction / steps  # ... 10 cm in 1 s
-    deltas[steps:steps + 5, 2] = -0.01  # then 5 cm down
+    deltas[steps : steps + 5, 2] = -0.01  # then 5 cm down
     widths = np.full(len(deltas), 0.04)
     run = jax.jit(lambda d: cartesian_rollout(bm, idx, d, jnp.asarray(deltas), widths, N_SUB))
     _, trace = run(d0)

@@ -20,8 +20,12 @@ def _allowed_pairs():
 
 def test_catalogue_matches_design_table():
     expected = {
-        "G0": (0.1034, 0.080), "G1": (0.2134, 0.080), "G2": (0.1434, 0.080),
-        "G3": (0.1234, 0.100), "G4": (0.0734, 0.080), "G5": (0.1500, 0.085),
+        "G0": (0.1034, 0.080),
+        "G1": (0.2134, 0.080),
+        "G2": (0.1434, 0.080),
+        "G3": (0.1234, 0.100),
+        "G4": (0.0734, 0.080),
+        "G5": (0.1500, 0.085),
         "G6": (0.2300, 0.155),
     }
     assert {k: (g.tcp_offset, g.max_opening) for k, g in GRIPPERS.items()} == expected
@@ -98,8 +102,9 @@ def test_unknown_gripper_and_heavy_pairing_are_refused():
 
 
 def test_grid_gripper_builds():
-    g = GripperSpec("grid", tcp_offset=0.18, max_opening=0.11, finger_travel=0.055,
-                    finger_length=0.13)
+    g = GripperSpec(
+        "grid", tcp_offset=0.18, max_opening=0.11, finger_travel=0.055, finger_length=0.13
+    )
     m = make_model("franka", g)
     assert m.nu == 8
 

@@ -28,7 +28,9 @@ def test_flange_matches_dh_table_at_random_angles(robot):
         q = rng.uniform(lo, hi)
         d, ids = _forward(m, q)
         ref = dh_flange_pose(robot, q)
-        np.testing.assert_allclose(d.site_xpos[ids.flange_site], ref[:3, 3], atol=FK_TOL)
+        np.testing.assert_allclose(
+            d.site_xpos[ids.flange_site] - spec.base_pos, ref[:3, 3], atol=FK_TOL
+        )
         np.testing.assert_allclose(
             d.site_xmat[ids.flange_site].reshape(3, 3), ref[:3, :3], atol=FK_TOL
         )

@@ -5,11 +5,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 from envs import make_model
 from envs.batching import batch_models, batched, model_slice
 from envs.sim import initial_data
-from mujoco import mjx
 
 GRIPPERS_FRANKA = ["G0", "G1", "G2", "G3", "G4", "G5"]
 N_STEPS = 5

@@ -1,0 +1,1 @@
+"""Thin entry points: python -m benchmarks.<name>."""

@@ -1,0 +1,92 @@
+"""Train a diffusion (or BC) policy on a demonstration dataset, resuming if --out has checkpoints.
+
+    python -m benchmarks.train --task pick_place --data DATA_DIR --out RUN_DIR \
+        [--config tiny|default] [--policy diffusion|bc] [--steps N] [--seed S]
+
+Everything (arguments, dataset, configs, an existing run in --out) is checked before anything
+is compiled or written; a problem prints one line to stderr and exits with code 2.
+``--steps`` sets the schedule length ``total_steps`` (warm-up capped at steps - 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from dpadapt_jax import config as cfg
+from dpadapt_jax.data import load_dataset
+
+EXIT_BAD_INPUT = 2
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    def error(self, message: str):
+        _fail(f"{self.prog}: error: {message}")
+
+
+def _fail(message: str):
+    print(" ".join(str(message).split()), file=sys.stderr)
+    raise SystemExit(EXIT_BAD_INPUT)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _OneLineParser(prog="benchmarks.train", description=__doc__.splitlines()[0])
+    parser.add_argument("--task", required=True, help="task name; must match the dataset's")
+    parser.add_argument("--data", required=True, help="dataset directory (dataset.npz, meta.json)")
+    parser.add_argument("--out", required=True, help="run directory: checkpoints/ and log.jsonl")
+    presets, kinds = ", ".join(cfg.PRESET_NAMES), ", ".join(cfg.POLICY_KINDS)
+    parser.add_argument("--config", default="default", help=f"preset: {presets}")
+    parser.add_argument("--policy", default="diffusion", help=f"one of {kinds}")
+    parser.add_argument("--steps", type=int, default=None, help="training steps (total_steps)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def _configs(args: argparse.Namespace, obs_dim: int, action_dim: int):
+    policy_config = cfg.policy_config(
+        args.config, obs_dim=obs_dim, action_dim=action_dim, kind=args.policy
+    )
+    overrides = {"seed": args.seed}
+    if args.steps is not None:
+        if args.steps < 1:
+            raise ValueError(f"--steps={args.steps} is out of range: allowed >= 1")
+        warmup = cfg.train_config(args.config).warmup_steps
+        overrides.update(total_steps=args.steps, warmup_steps=min(warmup, args.steps - 1))
+    return policy_config, cfg.train_config(args.config, **overrides)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.config not in cfg.PRESET_NAMES:
+            raise ValueError(
+                f"unknown --config {args.config!r}; known: {', '.join(cfg.PRESET_NAMES)}"
+            )
+        if args.policy not in cfg.POLICY_KINDS:
+            raise ValueError(
+                f"unknown --policy {args.policy!r}; known: {', '.join(cfg.POLICY_KINDS)}"
+            )
+        dataset = load_dataset(args.data)
+        if dataset.meta["task"] != args.task:
+            raise ValueError(f"--task {args.task!r} but the dataset is of {dataset.meta['task']!r}")
+        policy_config, train_config = _configs(args, dataset.obs_dim, dataset.action_dim)
+    except ValueError as err:
+        _fail(f"benchmarks.train: error: {err}")
+
+    from dpadapt_jax.train import read_log, train  # jax and flax load only for valid input
+
+    try:
+        state = train(
+            policy_config, train_config, args.data, args.out, progress=not args.no_progress
+        )
+    except ValueError as err:  # an existing run in --out that does not match
+        _fail(f"benchmarks.train: error: {err}")
+    log = read_log(args.out)
+    loss = f"{log[-1]['loss']:.4g}" if log else "n/a"
+    print(f"trained {policy_config.kind} to step {int(state.step)}, loss {loss}, in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

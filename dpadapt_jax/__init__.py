@@ -1,0 +1,1 @@
+"""dpadapt_jax: diffusion policy, DDIM with hooks, adaptation, projection, training, evaluation."""

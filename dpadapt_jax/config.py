@@ -1,0 +1,271 @@
+"""Frozen configurations of the policy (network, diffusion) and of its training, with presets.
+
+Both configs validate once, at construction, and name the offending field and its allowed
+range. Overrides make new objects (``config.replace(down_dims=(64, 128))`` re-validates).
+Presets are looked up by name: ``policy_config("tiny", obs_dim=..., action_dim=...)`` and
+``train_config("default", total_steps=...)``; an unknown name lists the known ones.
+
+Presets:
+
+- ``tiny``: a 0.2M-parameter denoiser (down_dims (32, 64), kernel 3) and a short,
+  fast-converging schedule (400 steps at lr 3e-3), for CPU tests and CI smoke runs.
+- ``default``: the GPU configuration. down_dims (128, 256, 384), kernel 5, 8 groups and a
+  128-dim step embedding are Simple DP3's UNet, whose training scheme the paper says it
+  follows: 11.8M parameters against 65.8M for Diffusion Policy's (256, 512, 1024), which
+  matters because the denoiser runs K times per chunk for every episode x configuration
+  inside the compiled rollout, and because results/ ships checkpoints. The optimiser is
+  Diffusion Policy's (AdamW lr 1e-4, betas .95/.999, wd 1e-6, 500 warm-up steps, cosine).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from types import MappingProxyType
+from typing import Any
+
+POLICY_KINDS = ("diffusion", "bc")
+
+
+def _fail(name: str, value: Any, allowed: str) -> None:
+    raise ValueError(f"{name}={value!r} is out of range: allowed {allowed}")
+
+
+def _check_int(name: str, value: Any, low: int, high: int | None = None, rule: str = "") -> None:
+    ok = isinstance(value, int) and not isinstance(value, bool) and value >= low
+    if ok and high is not None:
+        ok = value <= high
+    if not ok:
+        allowed = f"integer in [{low}, {'inf' if high is None else high}]"
+        _fail(name, value, f"{allowed} ({rule})" if rule else allowed)
+
+
+def _check_float(name: str, value: Any, low: float, high: float, *, closed: str = "[]") -> None:
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if ok:
+        ok = (value >= low if closed[0] == "[" else value > low) and (
+            value <= high if closed[1] == "]" else value < high
+        )
+    if not ok:
+        _fail(name, value, f"{closed[0]}{low}, {high}{closed[1]}")
+
+
+def _check_dims(name: str, value: Any, min_len: int) -> None:
+    ok = isinstance(value, tuple) and len(value) >= min_len
+    ok = ok and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value)
+    if not ok:
+        _fail(name, value, f"tuple of >= {min_len} positive integers")
+
+
+class _ConfigMixin:
+    """``replace``, ``to_dict`` and ``from_dict`` shared by the frozen configs."""
+
+    def replace(self, **changes: Any):
+        """A new config with ``changes`` applied (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (tuples become lists)."""
+        return {
+            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+            for f in dataclasses.fields(self)
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]):
+        """Inverse of ``to_dict``; unknown or missing keys are a ``ValueError``."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown fields {unknown}; known: {sorted(names)}")
+        kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        try:
+            return cls(**kwargs)
+        except TypeError as err:  # a missing required field
+            raise ValueError(f"{cls.__name__}: {err}") from None
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class PolicyConfig(_ConfigMixin):
+    """The policy: network architecture, chunk shapes and the diffusion process.
+
+    Shapes: observations [To, Do] in, action chunk [H, Da] out, of which the Ta steps from
+    To - 1 on are executed.
+    """
+
+    obs_dim: int  # Do
+    action_dim: int  # Da
+    kind: str = "diffusion"  # 'diffusion' (ConditionalUnet1D + DDPM/DDIM) or 'bc' (MLP)
+    horizon: int = 16  # H
+    n_obs_steps: int = 2  # To
+    n_action_steps: int = 8  # Ta
+    down_dims: tuple[int, ...] = (128, 256, 384)
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 128
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10  # K
+    ddim_eta: float = 0.0
+    clip_sample: bool = True
+    bc_hidden_dims: tuple[int, ...] = (256, 256, 256)
+
+    # Fields that only change inference: a checkpoint may be loaded with other values.
+    INFERENCE_FIELDS = ("num_inference_steps", "ddim_eta", "clip_sample")
+
+    def __post_init__(self):
+        if self.kind not in POLICY_KINDS:
+            _fail("kind", self.kind, f"one of {POLICY_KINDS}")
+        _check_int("obs_dim", self.obs_dim, 1)
+        _check_int("action_dim", self.action_dim, 1)
+        _check_int("n_obs_steps", self.n_obs_steps, 1)
+        _check_int("n_action_steps", self.n_action_steps, 1)
+        _check_int(
+            "horizon",
+            self.horizon,
+            self.n_obs_steps - 1 + self.n_action_steps,
+            rule="horizon >= n_obs_steps - 1 + n_action_steps",
+        )
+        _check_dims("down_dims", self.down_dims, 1)
+        # Each level but the last halves the horizon.
+        factor = 2 ** (len(self.down_dims) - 1)
+        if self.horizon % factor:
+            _fail("horizon", self.horizon, f"a multiple of 2**(len(down_dims)-1) = {factor}")
+        _check_int("kernel_size", self.kernel_size, 1)
+        if self.kernel_size % 2 == 0:
+            _fail("kernel_size", self.kernel_size, "an odd integer >= 1 ('same' padding)")
+        _check_int("n_groups", self.n_groups, 1)
+        for d in self.down_dims:
+            if d % self.n_groups:
+                _fail("down_dims", self.down_dims, f"multiples of n_groups={self.n_groups}")
+        _check_int("step_embed_dim", self.step_embed_dim, 4)
+        if self.step_embed_dim % 2:
+            _fail("step_embed_dim", self.step_embed_dim, "an even integer >= 4 (sin and cos)")
+        _check_int("num_train_timesteps", self.num_train_timesteps, 2)
+        _check_int(
+            "num_inference_steps",
+            self.num_inference_steps,
+            1,
+            self.num_train_timesteps,
+            rule="at most num_train_timesteps",
+        )
+        _check_float("ddim_eta", self.ddim_eta, 0.0, 1.0)
+        if not isinstance(self.clip_sample, bool):
+            _fail("clip_sample", self.clip_sample, "True or False")
+        _check_dims("bc_hidden_dims", self.bc_hidden_dims, 1)
+
+    @property
+    def obs_cond_dim(self) -> int:
+        """To * Do, the flattened observation history that conditions the network."""
+        return self.n_obs_steps * self.obs_dim
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainConfig(_ConfigMixin):
+    """Optimiser, schedule, EMA and bookkeeping of a training run.
+
+    EMA follows Diffusion Policy's ``EMAModel`` warm-up: the decay at update n (0-based) is
+    ``min(1 - (1 + n) ** -ema_power, ema_max_decay)`` (0 at the first update, so the EMA starts
+    at the trained weights, ~0.99 after 500 updates, capped at ``ema_max_decay``).
+    Batches are drawn with replacement, a function of (seed, step) only.
+    """
+
+    learning_rate: float = 1e-4
+    adam_b1: float = 0.95
+    adam_b2: float = 0.999
+    adam_eps: float = 1e-8
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    total_steps: int = 50_000  # length of the cosine schedule
+    batch_size: int = 256
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    seed: int = 0
+    checkpoint_every: int = 5_000
+    log_every: int = 100
+    max_to_keep: int = 2
+
+    # Fields that do not change the trained weights: a run may resume with other values.
+    BOOKKEEPING_FIELDS = ("checkpoint_every", "log_every", "max_to_keep")
+
+    def __post_init__(self):
+        _check_float("learning_rate", self.learning_rate, 0.0, 1.0, closed="(]")
+        _check_float("adam_b1", self.adam_b1, 0.0, 1.0, closed="[)")
+        _check_float("adam_b2", self.adam_b2, 0.0, 1.0, closed="[)")
+        _check_float("adam_eps", self.adam_eps, 0.0, 1.0, closed="(]")
+        _check_float("weight_decay", self.weight_decay, 0.0, 1.0)
+        _check_int("total_steps", self.total_steps, 1)
+        _check_int(
+            "warmup_steps", self.warmup_steps, 0, self.total_steps - 1, rule="below total_steps"
+        )
+        _check_int("batch_size", self.batch_size, 1)
+        _check_float("ema_power", self.ema_power, 0.0, 10.0, closed="(]")
+        _check_float("ema_max_decay", self.ema_max_decay, 0.0, 1.0, closed="[)")
+        _check_int("seed", self.seed, 0, 2**31 - 1)
+        _check_int("checkpoint_every", self.checkpoint_every, 1)
+        _check_int("log_every", self.log_every, 1)
+        _check_int("max_to_keep", self.max_to_keep, 1)
+
+
+_POLICY_PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType(
+    {
+        "tiny": MappingProxyType(
+            dict(
+                down_dims=(32, 64),
+                kernel_size=3,
+                n_groups=8,
+                step_embed_dim=32,
+                bc_hidden_dims=(64, 64),
+            )
+        ),
+        "default": MappingProxyType({}),
+    }
+)
+_TRAIN_PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType(
+    {
+        "tiny": MappingProxyType(
+            dict(
+                learning_rate=3e-3,
+                warmup_steps=10,
+                total_steps=400,
+                batch_size=64,
+                checkpoint_every=200,
+                log_every=20,
+            )
+        ),
+        "default": MappingProxyType({}),
+    }
+)
+PRESET_NAMES = tuple(_POLICY_PRESETS)
+
+
+def _preset(table: Mapping[str, Mapping[str, Any]], name: str) -> Mapping[str, Any]:
+    if name not in table:
+        raise ValueError(f"unknown config preset {name!r}; known: {', '.join(table)}")
+    return table[name]
+
+
+def policy_config(name: str, *, obs_dim: int, action_dim: int, **overrides: Any) -> PolicyConfig:
+    """The named policy preset for a dataset with ``obs_dim`` / ``action_dim``."""
+    return PolicyConfig(
+        obs_dim=obs_dim, action_dim=action_dim, **{**_preset(_POLICY_PRESETS, name), **overrides}
+    )
+
+
+def train_config(name: str, **overrides: Any) -> TrainConfig:
+    """The named training preset."""
+    return TrainConfig(**{**_preset(_TRAIN_PRESETS, name), **overrides})
+
+
+def config_mismatches(
+    stored: Mapping[str, Any], given: Mapping[str, Any], ignore: tuple[str, ...] = ()
+) -> list[str]:
+    """'field: stored X, given Y' for every differing field of two ``to_dict`` outputs."""
+    out = []
+    for key in sorted(set(stored) | set(given)):
+        if key in ignore:
+            continue
+        a, b = stored.get(key, "<absent>"), given.get(key, "<absent>")
+        if a != b:
+            out.append(f"{key}: checkpoint {a!r}, given {b!r}")
+    return out

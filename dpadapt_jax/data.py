@@ -1,0 +1,244 @@
+"""Demonstration datasets on disk and the window indices that training samples from.
+
+A dataset is a directory holding
+
+- ``dataset.npz`` with ``data/obs`` float32 [N, Do], ``data/action`` float32 [N, Da] and
+  ``meta/episode_ends`` int64 [E]: the exclusive end index of each episode in the
+  concatenated steps, strictly increasing, last == N (Diffusion Policy's replay-buffer layout);
+- ``meta.json``: a dict with at least ``REQUIRED_META`` keys, plus ``num_steps``,
+  ``num_episodes`` and ``dataset_sha256`` (of ``dataset.npz``) that ``save_dataset`` adds and
+  ``load_dataset`` checks, so a half-replaced or corrupted pair is an error, not silent data.
+
+Windows follow Diffusion Policy's ``SequenceSampler``: H consecutive steps of one episode,
+starting from -(To - 1) to L - H + (Ta - 1) within an episode of length L, with out-of-episode
+steps filled by repeating the edge step. Observations of a window are its first To steps.
+This module is numpy only (no compilation), so entry points can validate data cheaply.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DATA_FILE = "dataset.npz"
+META_FILE = "meta.json"
+REQUIRED_META = ("task", "robot", "gripper", "seed", "control_hz", "code_version")
+_KEYS = {"data/obs": np.float32, "data/action": np.float32, "meta/episode_ends": np.int64}
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    """obs [N, Do] float32, action [N, Da] float32, episode_ends [E] int64, meta dict."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    episode_ends: np.ndarray
+    meta: Mapping[str, Any]
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.obs.shape[1])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.action.shape[1])
+
+    @property
+    def fingerprint(self) -> str:
+        return str(self.meta["dataset_sha256"])
+
+
+def _check_arrays(obs: np.ndarray, action: np.ndarray, episode_ends: np.ndarray) -> None:
+    arrays = {"data/obs": obs, "data/action": action, "meta/episode_ends": episode_ends}
+    for key, dtype in _KEYS.items():
+        if arrays[key].dtype != dtype:
+            raise ValueError(f"{key} has dtype {arrays[key].dtype}, expected {np.dtype(dtype)}")
+    if obs.ndim != 2 or action.ndim != 2 or obs.shape[1] < 1 or action.shape[1] < 1:
+        raise ValueError(
+            f"data/obs {obs.shape} and data/action {action.shape} must be [N, Do] and [N, Da]"
+        )
+    if obs.shape[0] != action.shape[0] or obs.shape[0] == 0:
+        raise ValueError(
+            f"data/obs has {obs.shape[0]} steps and data/action {action.shape[0]}: "
+            "they must be equal and > 0"
+        )
+    if episode_ends.ndim != 1 or episode_ends.size == 0:
+        raise ValueError(f"meta/episode_ends must be [E >= 1], got shape {episode_ends.shape}")
+    if episode_ends[0] <= 0 or np.any(np.diff(episode_ends) <= 0):
+        raise ValueError("meta/episode_ends must be positive and strictly increasing")
+    if episode_ends[-1] != obs.shape[0]:
+        raise ValueError(
+            f"meta/episode_ends[-1] = {episode_ends[-1]} must equal the step count {obs.shape[0]}"
+        )
+    for key in ("data/obs", "data/action"):
+        if not np.all(np.isfinite(arrays[key])):
+            raise ValueError(f"{key} holds NaN or inf")
+
+
+def _atomic_write(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_dataset(
+    directory: str | os.PathLike,
+    obs: np.ndarray,
+    action: np.ndarray,
+    episode_ends: np.ndarray,
+    meta: Mapping[str, Any],
+) -> Path:
+    """Write a dataset (shapes in the module docstring); returns the directory.
+
+    Each file goes to a temporary name in ``directory`` and is then renamed over the target,
+    so a crash leaves the previous files or the new ones, and ``meta.json`` (written last)
+    pins the content hash of ``dataset.npz``.
+    """
+    obs, action = np.asarray(obs), np.asarray(action)
+    episode_ends = np.asarray(episode_ends)
+    _check_arrays(obs, action, episode_ends)
+    missing = [k for k in REQUIRED_META if k not in meta]
+    if missing:
+        raise ValueError(f"meta lacks required keys {missing}")
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    data_path = directory / DATA_FILE
+
+    def write_npz(f):
+        np.savez(f, **{"data/obs": obs, "data/action": action, "meta/episode_ends": episode_ends})
+
+    _atomic_write(data_path, write_npz)
+    full_meta = {
+        **meta,
+        "num_steps": int(obs.shape[0]),
+        "num_episodes": int(episode_ends.size),
+        "dataset_sha256": _sha256(data_path),
+    }
+    text = json.dumps(full_meta, indent=2, sort_keys=True) + "\n"
+    _atomic_write(directory / META_FILE, lambda f: f.write(text.encode()))
+    return directory
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def load_dataset(directory: str | os.PathLike) -> Dataset:
+    """Read and validate a dataset; any problem is a ``ValueError`` that names it."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ValueError(f"dataset directory {str(directory)!r} does not exist")
+    data_path, meta_path = directory / DATA_FILE, directory / META_FILE
+    for path in (data_path, meta_path):
+        if not path.is_file():
+            raise ValueError(f"dataset {str(directory)!r} lacks {path.name}")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{meta_path}: not valid JSON ({err})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
+    missing = [k for k in (*REQUIRED_META, "dataset_sha256") if k not in meta]
+    if missing:
+        raise ValueError(f"{meta_path} lacks required keys {missing}")
+    if _sha256(data_path) != meta["dataset_sha256"]:
+        raise ValueError(f"{data_path} does not match the sha256 in {META_FILE} (corrupt or stale)")
+    try:
+        with np.load(data_path, allow_pickle=False) as npz:
+            missing = [k for k in _KEYS if k not in npz.files]
+            if missing:
+                raise ValueError(f"{data_path} lacks arrays {missing} (has {npz.files})")
+            arrays = {k: npz[k] for k in _KEYS}
+    except (OSError, EOFError, zipfile.BadZipFile) as err:
+        raise ValueError(f"{data_path}: unreadable ({err})") from None
+    obs, action, ends = arrays["data/obs"], arrays["data/action"], arrays["meta/episode_ends"]
+    try:
+        _check_arrays(obs, action, ends)
+    except ValueError as err:
+        raise ValueError(f"{data_path}: {err}") from None
+    if meta.get("num_steps") != obs.shape[0] or meta.get("num_episodes") != ends.size:
+        raise ValueError(f"{meta_path}: num_steps / num_episodes disagree with {DATA_FILE}")
+    return Dataset(obs=obs, action=action, episode_ends=ends, meta=meta)
+
+
+def window_indices(
+    episode_ends: np.ndarray, horizon: int, pad_before: int, pad_after: int
+) -> np.ndarray:
+    """Step indices of every training window, int32 [W, H].
+
+    Row w lists the H global step indices of window w, edge-padded within its episode (as
+    ``SequenceSampler``: starts from -pad_before to L - H + pad_after, pad_before = To - 1,
+    pad_after = Ta - 1). Episodes too short for any window contribute none.
+    """
+    starts = np.concatenate([[0], episode_ends[:-1]]).astype(np.int64)
+    offsets = np.arange(horizon)
+    rows = []
+    for start, end in zip(starts, episode_ends, strict=True):
+        length = int(end - start)
+        first = np.arange(-pad_before, length - horizon + pad_after + 1)
+        if first.size == 0:
+            continue
+        local = np.clip(first[:, None] + offsets[None, :], 0, length - 1)
+        rows.append(local + start)
+    if not rows:
+        raise ValueError(
+            f"no episode is long enough for a window of H={horizon} "
+            f"(pad_before={pad_before}, pad_after={pad_after})"
+        )
+    return np.concatenate(rows).astype(np.int32)
+
+
+def two_mode_line_dataset(
+    num_episodes: int = 16, episode_length: int = 24, seed: int = 0, speed: float = 0.05
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    """A small synthetic dataset for tests and smoke runs: (obs, action, episode_ends, meta).
+
+    Each episode moves a point in a straight line from a random start in [-0.2, 0.2]^2, in
+    direction +45 deg (mode +1, even episodes) or -45 deg (mode -1, odd episodes) at ``speed``
+    per step. obs [N, 3] = (x, y, mode); action [N, 2] = the next position (x, y).
+    """
+    rng = np.random.default_rng(seed)
+    obs, action = [], []
+    t = np.arange(episode_length + 1)[:, None]
+    for e in range(num_episodes):
+        mode = 1.0 if e % 2 == 0 else -1.0
+        direction = np.array([1.0, mode]) / np.sqrt(2.0)
+        path = rng.uniform(-0.2, 0.2, size=2) + speed * t * direction
+        obs.append(np.concatenate([path[:-1], np.full((episode_length, 1), mode)], axis=1))
+        action.append(path[1:])
+    meta = {
+        "task": "two_mode_lines",
+        "robot": "none",
+        "gripper": "none",
+        "seed": seed,
+        "control_hz": 10,
+        "code_version": "synthetic",
+    }
+    episode_ends = np.arange(1, num_episodes + 1, dtype=np.int64) * episode_length
+    return (
+        np.concatenate(obs).astype(np.float32),
+        np.concatenate(action).astype(np.float32),
+        episode_ends,
+        meta,
+    )

@@ -1,0 +1,284 @@
+"""Training of the diffusion policy (DDPM eps-MSE) and of the BC baseline (MSE), with resume.
+
+One jitted step (``train_step``) samples a batch of windows on device, takes an AdamW step
+on a warm-up + cosine schedule and updates the EMA weights. Every random draw of step s is a
+function of (seed, s) only (``fold_in``), so a run killed after its checkpoint at step s and
+restarted gives bit-identical weights to an uninterrupted run.
+
+``train`` runs the loop: a tqdm bar, ``log.jsonl`` (one JSON object per line, each written
+with a single append; on resume the lines after the restored step are dropped), checkpoints
+every ``checkpoint_every`` steps and at the end (see ``dpadapt_jax.checkpoint``).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+from tqdm import tqdm
+
+from dpadapt_jax import checkpoint
+from dpadapt_jax import normalizer as nz
+from dpadapt_jax.bc import bc_loss
+from dpadapt_jax.config import PolicyConfig, TrainConfig
+from dpadapt_jax.data import Dataset, load_dataset, window_indices
+from dpadapt_jax.diffusion import cosine_schedule, ddpm_loss
+from dpadapt_jax.policy import init_params, make_model
+
+LOG_FILE = "log.jsonl"
+
+
+@struct.dataclass
+class TrainState:
+    """step: int32 [] (updates done); params, ema_params: network pytrees; opt_state: AdamW."""
+
+    step: jax.Array
+    params: Any
+    ema_params: Any
+    opt_state: Any
+
+
+@struct.dataclass
+class TrainData:
+    """Normalized obs [N, Do], normalized action [N, Da], window step indices int32 [W, H]."""
+
+    obs: jax.Array
+    action: jax.Array
+    windows: jax.Array
+
+
+def learning_rate_schedule(config: TrainConfig) -> optax.Schedule:
+    """Linear warm-up from 0 to ``learning_rate``, then cosine decay to 0 at ``total_steps``."""
+    return optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=config.learning_rate,
+        warmup_steps=config.warmup_steps,
+        decay_steps=config.total_steps,
+        end_value=0.0,
+    )
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    return optax.adamw(
+        learning_rate_schedule(config),
+        b1=config.adam_b1,
+        b2=config.adam_b2,
+        eps=config.adam_eps,
+        weight_decay=config.weight_decay,
+    )
+
+
+def ema_decay(config: TrainConfig, update: jax.Array) -> jax.Array:
+    """EMA decay at 0-based update n: min(1 - (1 + n) ** -power, max_decay) (0 at n = 0)."""
+    decay = 1.0 - (1.0 + update.astype(jnp.float32)) ** (-config.ema_power)
+    return jnp.clip(decay, 0.0, config.ema_max_decay)
+
+
+def _keys(config: TrainConfig) -> tuple[jax.Array, jax.Array]:
+    """(init key, train key): fixed functions of the seed."""
+    init_key, train_key = jax.random.split(jax.random.key(config.seed))
+    return init_key, train_key
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def make_train_state(policy_config: PolicyConfig, train_config: TrainConfig) -> TrainState:
+    """Step 0: freshly initialized params (from the seed), EMA = params, fresh AdamW state."""
+    params = init_params(policy_config, _keys(train_config)[0])
+    return TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        # jit outputs never alias, so the step may donate both params and ema_params.
+        ema_params=jax.tree.map(jnp.copy, params),
+        opt_state=make_optimizer(train_config).init(params),
+    )
+
+
+def make_train_data(
+    policy_config: PolicyConfig, dataset: Dataset, normalizer: nz.PolicyNormalizer
+) -> TrainData:
+    """Normalize the whole dataset once and precompute the windows (numpy), as device arrays."""
+    windows = window_indices(
+        dataset.episode_ends,
+        policy_config.horizon,
+        pad_before=policy_config.n_obs_steps - 1,
+        pad_after=policy_config.n_action_steps - 1,
+    )
+    return TrainData(
+        obs=nz.normalize(normalizer.obs, jnp.asarray(dataset.obs)),
+        action=nz.normalize(normalizer.action, jnp.asarray(dataset.action)),
+        windows=jnp.asarray(windows),
+    )
+
+
+def sample_batch(
+    policy_config: PolicyConfig, data: TrainData, key: jax.Array, batch_size: int
+) -> tuple[jax.Array, jax.Array]:
+    """B windows drawn uniformly with replacement -> (obs_cond [B, To*Do], action [B, H, Da])."""
+    rows = jax.random.randint(key, (batch_size,), 0, data.windows.shape[0])
+    steps = data.windows[rows]
+    obs = data.obs[steps[:, : policy_config.n_obs_steps]]
+    return obs.reshape(batch_size, -1), data.action[steps]
+
+
+def loss_fn(
+    policy_config: PolicyConfig,
+    params: Any,
+    obs_cond: jax.Array,
+    action: jax.Array,
+    key: jax.Array,
+) -> jax.Array:
+    """Diffusion: eps-MSE at uniform timesteps; BC: chunk MSE. Scalar float32."""
+    model = make_model(policy_config)
+    if policy_config.kind == "bc":
+        return bc_loss(lambda c: model.apply(params, c), obs_cond, action)
+    schedule = cosine_schedule(policy_config.num_train_timesteps)
+    return ddpm_loss(lambda x, t: model.apply(params, x, t, obs_cond), schedule, action, key)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("policy_config", "train_config"), donate_argnames="state"
+)
+def train_step(
+    policy_config: PolicyConfig, train_config: TrainConfig, state: TrainState, data: TrainData
+) -> tuple[TrainState, jax.Array]:
+    """One update: batch and noise from fold_in(train key, state.step). Returns (state, loss)."""
+    key = jax.random.fold_in(_keys(train_config)[1], state.step)
+    key_batch, key_loss = jax.random.split(key)
+    obs_cond, action = sample_batch(policy_config, data, key_batch, train_config.batch_size)
+    loss, grads = jax.value_and_grad(functools.partial(loss_fn, policy_config))(
+        state.params, obs_cond, action, key_loss
+    )
+    optimizer = make_optimizer(train_config)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    decay = ema_decay(train_config, state.step)
+    ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.ema_params, params)
+    new_state = TrainState(step=state.step + 1, params=params, ema_params=ema, opt_state=opt_state)
+    return new_state, loss
+
+
+def _append_line(path: Path, record: dict[str, Any]) -> None:
+    # One write() on an O_APPEND descriptor: concurrent readers never see half a line.
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, (json.dumps(record) + "\n").encode())
+    finally:
+        os.close(fd)
+
+
+def _truncate_log(path: Path, last_step: int) -> None:
+    """Keep the complete lines with step <= last_step (atomic rewrite)."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["step"] <= last_step:
+                kept.append(line + "\n")
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue  # a torn last line from a killed run
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(kept))
+    os.replace(tmp, path)
+
+
+def read_log(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
+    """The records of ``out_dir/log.jsonl`` (empty if absent)."""
+    path = Path(out_dir) / LOG_FILE
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def train(
+    policy_config: PolicyConfig,
+    train_config: TrainConfig,
+    dataset_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    steps: int | None = None,
+    progress: bool = True,
+) -> TrainState:
+    """Train until ``steps`` updates (default ``total_steps``), resuming from ``out_dir``.
+
+    Everything is validated before anything is compiled or written: the dataset, its
+    dimensions against ``policy_config``, ``steps`` <= ``total_steps``, and (when ``out_dir``
+    has checkpoints) the stored configs and dataset fingerprint; any problem is a ValueError.
+    Returns the final TrainState (the restored one if ``out_dir`` already reached ``steps``).
+    """
+    steps = train_config.total_steps if steps is None else steps
+    if not isinstance(steps, int) or not 1 <= steps <= train_config.total_steps:
+        allowed = f"[1, total_steps={train_config.total_steps}]"
+        raise ValueError(f"steps={steps!r} is out of range: allowed {allowed}")
+    dataset = load_dataset(dataset_dir)
+    for name, have in (("obs_dim", dataset.obs_dim), ("action_dim", dataset.action_dim)):
+        if getattr(policy_config, name) != have:
+            raise ValueError(
+                f"policy_config.{name}={getattr(policy_config, name)} but the dataset has {have}"
+            )
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"out_dir {str(out_dir)!r} exists and is not a directory")
+    dataset_info = {
+        "sha256": dataset.fingerprint,
+        "path": str(Path(dataset_dir).absolute()),
+        **{k: dataset.meta[k] for k in ("task", "robot", "gripper", "seed", "control_hz")},
+    }
+    resume_step = checkpoint.latest_step(out_dir)
+    if resume_step is None:
+        normalizer = nz.fit_policy(dataset.obs, dataset.action)
+        state = make_train_state(policy_config, train_config)
+    else:  # restore checks the stored configs before it reads any array
+        target = jax.eval_shape(functools.partial(make_train_state, policy_config, train_config))
+        state, normalizer, meta = checkpoint.restore(
+            out_dir, target, policy_config, train_config, resume_step
+        )
+        if meta["dataset"]["sha256"] != dataset.fingerprint:
+            raise ValueError(
+                f"{out_dir} was trained on dataset {meta['dataset']['path']} "
+                f"(sha256 {meta['dataset']['sha256'][:12]}), not on {dataset_dir}"
+            )
+    # Restored arrays come back committed to a device, fresh ones not; commit both alike so
+    # that a resumed run reuses the compiled step instead of compiling it again.
+    state = jax.device_put(state, jax.local_devices()[0])
+    data = make_train_data(policy_config, dataset, normalizer)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log_path = out_dir / LOG_FILE
+    start = int(state.step)
+    _truncate_log(log_path, start)
+    lr_at = learning_rate_schedule(train_config)
+
+    losses = []
+    t_last = time.perf_counter()
+    with tqdm(total=steps, initial=min(start, steps), disable=not progress, unit="step") as bar:
+        for done in range(start + 1, steps + 1):
+            state, loss = train_step(policy_config, train_config, state, data)
+            losses.append(loss)
+            if done % train_config.log_every == 0 or done == steps:
+                mean_loss = float(jnp.mean(jnp.stack(losses)))
+                now = time.perf_counter()
+                _append_line(
+                    log_path,
+                    {
+                        "step": done,
+                        "loss": mean_loss,
+                        "lr": float(lr_at(done - 1)),
+                        "ema_decay": float(ema_decay(train_config, jnp.asarray(done - 1))),
+                        "steps_per_s": len(losses) / (now - t_last),
+                    },
+                )
+                bar.set_postfix(loss=f"{mean_loss:.4g}")
+                losses, t_last = [], now
+            if done % train_config.checkpoint_every == 0 or done == steps:
+                checkpoint.save(
+                    out_dir, state, policy_config, train_config, normalizer, dataset_info
+                )
+            bar.update(1)
+    return state

@@ -6,8 +6,9 @@
 One batched `mjx.Model` holds every catalogue gripper the robot may carry (Franka: G0-G5);
 each configuration runs ``envs-per-config`` copies, all stepped by one compiled
 ``lax.scan`` over ``steps`` physics steps. Compile time and steady-state time are measured
-separately (``block_until_ready``). ``--compare-fusion`` repeats the run in a child process
-with XLA's CPU fusion emitters on (the XLA default that `envs` turns off) to record why.
+separately (``block_until_ready``). ``--compare-fusion`` repeats the smallest batch in a
+child process with XLA's CPU fusion emitters on (the XLA default that `envs` turns off), to
+record why they are off.
 """
 
 from __future__ import annotations

@@ -1,0 +1,254 @@
+"""Configuration adaptation: the paper's mappings between a new gripper and the base one.
+
+Paper eq. (1) and (2) and the 4-step rotation procedure (DESIGN.md section 7), as pure jnp
+functions of an `AdaptationParams`. The *adapted* quantities (primed, index 1 in the rotation
+procedure) live in the base gripper's frame, where the policy was trained; the others
+(index 2) are measured on, or commanded to, the robot with the new gripper.
+
+- Translation: ``z' = z + dd`` with ``dd = d_base - d_new`` (the flange height that puts the
+  base gripper's TCP where the new gripper's TCP is; dd < 0 for a longer gripper). A task
+  whose platform is ``h`` higher than in training adds ``-h`` after the grasp (case 3).
+  Commanded *displacements* need no inverse: a constant (or piecewise-constant) shift of
+  the observed height leaves ``dz`` unchanged, so `unadapt_dz` is the identity; the inverse
+  `unadapt_z` exists for absolute heights.
+- Width: ``g' = g0_max - alpha (gi_max - g)``, ``alpha = (g0_max - g0_grasp) /
+  (gi_max - gi_grasp)``, evaluated as ``alpha g + (g0_max - alpha gi_max)`` so that identical
+  grippers give the identity exactly; `unadapt_width` maps the policy's width command back.
+- Rotation (taking theta_x; the same for theta_y): ``d1 sin(theta1) = d2 sin(theta2)`` keeps
+  the lateral TCP offset equal, d1 = base TCP offset, d2 = new TCP offset. Each ``arcsin``
+  argument is clamped to [-1, 1] and the clamps are counted. The maps are meant for
+  ``|theta| <= pi/2``. Identical offsets (d1 == d2) give the identity exactly.
+
+Shapes: the functions are elementwise; params leaves are [] (or [G] under vmap / with
+broadcasting over gripper configurations).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+if TYPE_CHECKING:  # annotations only: importing `envs` at run time loads the MJX scenes
+    from envs.grippers import GripperSpec
+
+MAX_PLATFORM_SHIFT = 0.5  # m: far beyond the paper's 13 cm (22 cm vs 9 cm platform)
+
+
+@struct.dataclass
+class AdaptationParams:
+    """Calibration of one (base, new) gripper pair; all leaves are [] float32 arrays.
+
+    Attributes:
+      dd: flange-height shift ``base.tcp_offset - new.tcp_offset`` (m).
+      alpha: width scale ``(g0_max - g0_grasp) / (gi_max - gi_grasp)``.
+      width_offset: ``g0_max - alpha * gi_max`` (m), so that ``g' = alpha g + width_offset``.
+      g0_max: base gripper's max opening (m).
+      gi_max: new gripper's max opening (m).
+      d1: base TCP offset (m).
+      d2: new TCP offset (m).
+      platform_shift: h, how much higher the place surface is than in training (m).
+    """
+
+    dd: jax.Array
+    alpha: jax.Array
+    width_offset: jax.Array
+    g0_max: jax.Array
+    gi_max: jax.Array
+    d1: jax.Array
+    d2: jax.Array
+    platform_shift: jax.Array
+
+
+def _check_grasp(name: str, width: float, max_opening: float):
+    if not (math.isfinite(width) and 0.0 <= width < max_opening):
+        raise ValueError(
+            f"{name}={width!r} is out of range: allowed [0, {max_opening}) (the gripper's "
+            "max_opening is excluded: alpha would divide by zero)"
+        )
+
+
+def adaptation_params(
+    base: GripperSpec,
+    new: GripperSpec,
+    *,
+    grasp_width_base: float,
+    grasp_width_new: float,
+    platform_shift: float = 0.0,
+) -> AdaptationParams:
+    """The "offline calibration" of the paper, from the two `GripperSpec`s.
+
+    Args:
+      base: the gripper of the training demonstrations (G0).
+      new: the gripper in use.
+      grasp_width_base: opening of ``base`` when it holds the object (m), in [0, max_opening).
+      grasp_width_new: opening of ``new`` when it holds the object (m), in [0, max_opening).
+      platform_shift: h (m), in [-0.5, 0.5]; a platform h higher than in training.
+    """
+    _check_grasp("grasp_width_base", grasp_width_base, base.max_opening)
+    _check_grasp("grasp_width_new", grasp_width_new, new.max_opening)
+    if not (math.isfinite(platform_shift) and abs(platform_shift) <= MAX_PLATFORM_SHIFT):
+        raise ValueError(
+            f"platform_shift={platform_shift!r} is out of range: allowed "
+            f"[-{MAX_PLATFORM_SHIFT}, {MAX_PLATFORM_SHIFT}]"
+        )
+    # In float64 first: identical grippers give alpha == 1.0 and width_offset == 0.0 exactly.
+    alpha = (base.max_opening - grasp_width_base) / (new.max_opening - grasp_width_new)
+    width_offset = base.max_opening - alpha * new.max_opening
+
+    def arr(x):
+        return jnp.asarray(x, jnp.float32)
+
+    return AdaptationParams(
+        dd=arr(base.tcp_offset - new.tcp_offset),
+        alpha=arr(alpha),
+        width_offset=arr(width_offset),
+        g0_max=arr(base.max_opening),
+        gi_max=arr(new.max_opening),
+        d1=arr(base.tcp_offset),
+        d2=arr(new.tcp_offset),
+        platform_shift=arr(platform_shift),
+    )
+
+
+def identity_params(gripper: GripperSpec, *, grasp_width: float = 0.0) -> AdaptationParams:
+    """Parameters that map ``gripper`` onto itself (every map is then the exact identity)."""
+    return adaptation_params(
+        gripper, gripper, grasp_width_base=grasp_width, grasp_width_new=grasp_width
+    )
+
+
+# --- translation ------------------------------------------------------------------------------
+
+
+def adapt_z(z: jax.Array, params: AdaptationParams, grasped: jax.Array) -> jax.Array:
+    """Observed flange height -> the base frame: ``z + dd - h * grasped``.
+
+    Args:
+      z: [...] flange height measured with the new gripper (m).
+      grasped: [...] 0/1 (traced), 1 after the grasp (the place phase).
+    """
+    return z + params.dd - params.platform_shift * grasped
+
+
+def unadapt_z(z_adapted: jax.Array, params: AdaptationParams, grasped: jax.Array) -> jax.Array:
+    """Inverse of `adapt_z` for absolute heights (m)."""
+    return z_adapted - params.dd + params.platform_shift * grasped
+
+
+def unadapt_dz(dz_adapted: jax.Array, params: AdaptationParams) -> jax.Array:
+    """Commanded height displacement -> the robot: the identity.
+
+    ``z' = z + c`` with c constant between observations, so ``dz' = dz``; where c jumps (at
+    the grasp, by -h) the jump is in the observation, not in the commanded displacement.
+    """
+    del params
+    return dz_adapted
+
+
+# --- width ------------------------------------------------------------------------------------
+
+
+def adapt_width(width: jax.Array, params: AdaptationParams) -> jax.Array:
+    """New gripper's opening -> base units: ``g0_max - alpha (gi_max - g)`` (m)."""
+    return params.alpha * width + params.width_offset
+
+
+def unadapt_width(width_adapted: jax.Array, params: AdaptationParams) -> jax.Array:
+    """Policy's width command (base units) -> the new gripper's opening (m).
+
+    Not clipped: the gripper's range is the controller's to enforce.
+    """
+    return (width_adapted - params.width_offset) / params.alpha
+
+
+# --- rotation ---------------------------------------------------------------------------------
+
+
+def clamped_arcsin(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``arcsin`` with its argument clamped to [-1, 1].
+
+    Returns:
+      (angle [...] rad, clamps [] int32: how many elements had |x| > 1). The derivative is 0
+      where clamped (no inf / nan from arcsin's derivative at +-1).
+    """
+    inside = jnp.abs(x) < 1.0
+    safe = jnp.where(inside, x, 0.0)
+    angle = jnp.where(inside, jnp.arcsin(safe), jnp.sign(x) * (jnp.pi / 2))
+    return angle, jnp.sum(jnp.abs(x) > 1.0).astype(jnp.int32)
+
+
+def _same_offsets(params: AdaptationParams) -> jax.Array:
+    return params.d1 == params.d2
+
+
+def adapt_angle(theta_base: jax.Array, params: AdaptationParams) -> tuple[jax.Array, jax.Array]:
+    """Eq. (2): the new robot's angle with the base's lateral TCP offset.
+
+    ``theta* = arcsin(d1 / d2 sin(theta))``.
+
+    Returns:
+      (theta* [...] rad, clamps [] int32).
+    """
+    angle, clamps = clamped_arcsin(params.d1 / params.d2 * jnp.sin(theta_base))
+    same = _same_offsets(params)
+    return jnp.where(same, theta_base, angle), jnp.where(same, 0, clamps)
+
+
+def observe_angle(theta_new: jax.Array, params: AdaptationParams) -> tuple[jax.Array, jax.Array]:
+    """Step (1): the measured angle of the new robot in the base frame, fed to the policy.
+
+    ``theta1 = arcsin(d2 sin(theta2) / d1)``, the inverse of `adapt_angle`.
+
+    Returns:
+      (theta1 [...] rad, clamps [] int32).
+    """
+    angle, clamps = clamped_arcsin(params.d2 / params.d1 * jnp.sin(theta_new))
+    same = _same_offsets(params)
+    return jnp.where(same, theta_new, angle), jnp.where(same, 0, clamps)
+
+
+def rotation_command(
+    theta_new: jax.Array, dtheta_base: jax.Array, params: AdaptationParams
+) -> tuple[jax.Array, jax.Array]:
+    """Steps (1)-(3) of the paper's procedure: the new robot's rotation command.
+
+    (1) theta1_t0 = arcsin(d2 sin(theta2_t0) / d1) (what the policy saw); (2) the policy's
+    action dtheta1 leads the base robot to theta1_t1 = theta1_t0 + dtheta1; (3) the new
+    robot is commanded dtheta2 = arcsin(d1 sin(theta1_t1) / d2) - theta2_t0. Step (4),
+    executing it, is the controller's; repeating every control step reaches theta*.
+
+    Args:
+      theta_new: [...] theta2_t0, the new robot's current angle (rad).
+      dtheta_base: [...] dtheta1, the policy's rotation action (rad).
+    Returns:
+      (dtheta2 [...] rad, clamps [] int32 over both arcsins).
+    """
+    theta1_t0, clamps_observe = observe_angle(theta_new, params)
+    theta2_t1, clamps_adapt = adapt_angle(theta1_t0 + dtheta_base, params)
+    dtheta_new = jnp.where(_same_offsets(params), dtheta_base, theta2_t1 - theta_new)
+    return dtheta_new, clamps_observe + clamps_adapt
+
+
+def adapted_cumulative_angles(
+    theta_base: jax.Array, dtheta_base: jax.Array, params: AdaptationParams
+) -> tuple[jax.Array, jax.Array]:
+    """Cumulative rotation targets of a chunk for the new robot (the projection's theta_target).
+
+    ``arcsin(d1/d2 sin(theta1_t0 + sum_{r<=j} dtheta1_r)) - arcsin(d1/d2 sin(theta1_t0))``,
+    the rotation term of the paper's eq. (6) without its correction.
+
+    Args:
+      theta_base: [...] theta1_t0, the adapted current angle (rad).
+      dtheta_base: [Ta, ...] the policy's rotation actions of the chunk (rad).
+    Returns:
+      (targets [Ta, ...] rad, clamps [] int32).
+    """
+    cumulative = jnp.cumsum(dtheta_base, axis=0)
+    ahead, clamps_ahead = adapt_angle(theta_base + cumulative, params)
+    now, clamps_now = adapt_angle(theta_base, params)
+    targets = jnp.where(_same_offsets(params), cumulative, ahead - now)
+    return targets, clamps_ahead + clamps_now

@@ -28,7 +28,11 @@ def _parse_ints(text: str, name: str) -> list[int]:
     except ValueError:
         values = []
     if not values or min(values) < 1:
-        raise SystemExit(f"error: --{name} must be a comma list of positive integers, got {text!r}")
+        print(
+            f"error: --{name} must be a comma list of positive integers, got {text!r}",
+            file=sys.stderr,
+        )
+        raise SystemExit(2)
     return values
 
 
@@ -133,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             "--robot",
             args.robot,
             "--envs-per-config",
-            args.envs_per_config,
+            str(envs_per_config[0]),  # the smallest batch: with the emitters on, vmap crawls
             "--steps",
             str(args.steps),
             "--modes",

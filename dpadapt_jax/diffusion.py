@@ -20,6 +20,11 @@ from it. ``hook_mask`` [K] is traced data: different masks reuse one compiled pr
 an unbatched mask the hook runs (``lax.cond``) only at masked steps; if the mask is batched
 under ``vmap``, ``cond`` becomes a select and the hook is evaluated at every step, its result
 kept only where the mask is true. ``last_steps_mask(K, n)`` builds the paper's "last n steps".
+
+Stateful hooks: with ``hook_state`` (any pytree) given, the hook is called as
+``hook(i, chunk, context, step, hook_state) -> (chunk, hook_state)``, the state is carried
+through the scan (unchanged at unmasked steps), and the sampler returns ``(sample,
+hook_state)``; e.g. a projection accumulating its solver statistics over the steps.
 """
 
 from __future__ import annotations
@@ -124,15 +129,20 @@ def ddim_sample(
     hook: Hook | None = None,
     hook_mask: jax.Array | None = None,
     context: Any = None,
-) -> jax.Array:
+    hook_state: Any = None,
+) -> jax.Array | tuple[jax.Array, Any]:
     """Run K DDIM steps from x_init (pure noise, any shape, e.g. [H, Da] or [B, H, Da]).
 
     ``eps_fn(x_t, t) -> eps`` with t an int32 scalar; ``key`` draws the eta > 0 noise (one
-    fold per step). ``hook`` / ``hook_mask`` [K] / ``context``: see the module docstring;
-    without a mask the hook runs at every step. Returns the final sample (same shape).
+    fold per step). ``hook`` / ``hook_mask`` [K] / ``context`` / ``hook_state``: see the
+    module docstring; without a mask the hook runs at every step. Returns the final sample
+    (same shape), or ``(sample, hook_state)`` when ``hook_state`` is given.
     """
     if hook is None and hook_mask is not None:
         raise ValueError("hook_mask was given without a hook")
+    if hook is None and hook_state is not None:
+        raise ValueError("hook_state was given without a hook")
+    stateful = hook_state is not None
     steps = num_inference_steps
     timesteps = ddim_timesteps(schedule.num_train_timesteps, steps)
     prev_timesteps = timesteps - schedule.num_train_timesteps // steps
@@ -143,7 +153,8 @@ def ddim_sample(
         raise ValueError(f"hook_mask has shape {hook_mask.shape}, expected ({steps},)")
     abar = schedule.alphas_cumprod
 
-    def body(x, inputs):
+    def body(carry, inputs):
+        x, state = carry
         i, t, t_prev, apply_hook = inputs
         eps = eps_fn(x, t)
         a_t = abar[t]
@@ -158,8 +169,14 @@ def ddim_sample(
         x = (jnp.sqrt(a_prev) * x0 + direction + std * noise).astype(x_init.dtype)
         if hook is not None:
             info = DDIMStep(timestep=t, prev_timestep=t_prev, alpha_bar_prev=a_prev, x0=x0, eps=eps)
-            x = jax.lax.cond(apply_hook, lambda c: hook(i, c, context, info), lambda c: c, x)
-        return x, None
+
+            def apply(c):
+                if stateful:
+                    return hook(i, c[0], context, info, c[1])
+                return hook(i, c[0], context, info), c[1]
+
+            x, state = jax.lax.cond(apply_hook, apply, lambda c: c, (x, state))
+        return (x, state), None
 
     xs = (
         jnp.arange(steps, dtype=jnp.int32),
@@ -167,5 +184,5 @@ def ddim_sample(
         jnp.asarray(prev_timesteps),
         hook_mask,
     )
-    x, _ = jax.lax.scan(body, x_init, xs)
-    return x
+    (x, state), _ = jax.lax.scan(body, (x_init, hook_state), xs)
+    return (x, state) if stateful else x

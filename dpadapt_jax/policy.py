@@ -57,16 +57,18 @@ def sample_normalized_chunk(
     hook: Hook | None = None,
     hook_mask: jax.Array | None = None,
     context: Any = None,
-) -> jax.Array:
+    hook_state: Any = None,
+) -> jax.Array | tuple[jax.Array, Any]:
     """Normalized chunk [H, Da] for a normalized, flattened observation history [To*Do].
 
     Diffusion: K DDIM steps from noise drawn from ``key`` (hook contract in
     ``dpadapt_jax.diffusion``; the hook sees normalized chunks, so a hook that needs data
-    units should carry the normalizer in ``context``). BC: one forward pass; a hook is an error.
+    units should carry the normalizer in ``context``). With ``hook_state`` given the hook is
+    stateful and ``(chunk, hook_state)`` is returned. BC: one forward pass; a hook is an error.
     """
     model = make_model(config)
     if config.kind == "bc":
-        if hook is not None or hook_mask is not None:
+        if hook is not None or hook_mask is not None or hook_state is not None:
             raise ValueError("the bc policy has no denoising steps: hook must be None")
         return model.apply(params, obs_cond[None])[0]
     key_init, key_steps = jax.random.split(key)
@@ -86,6 +88,7 @@ def sample_normalized_chunk(
         hook=hook,
         hook_mask=hook_mask,
         context=context,
+        hook_state=hook_state,
     )
 
 

@@ -1,7 +1,9 @@
 """MJX scenes: robots, parametric grippers, props, batched models and the Cartesian controller.
 
 `envs` knows nothing of policies. Public entry points: `GRIPPERS`, `GripperSpec`, `ROBOTS`,
-`make_model`, `batch_models`, `batched`, and the controller in `envs.controller`.
+`make_model`, `batch_models`, `batched`, the controller in `envs.controller`, and the tasks:
+`load(task, robot=..., gripper=..., **options)` (`envs.tasks`: outcomes, scripted experts,
+compiled scripted rollouts and demonstration collection).
 
 Importing `envs` adds ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` unless the
 user set that flag: with XLA's CPU fusion emitters on, any loop around `mjx.step` (a scan
@@ -28,12 +30,15 @@ with _contextlib.redirect_stdout(_io.StringIO()):
 from envs.grippers import BASE_GRIPPER, GRIPPERS, GripperSpec, get_gripper
 from envs.robots import ROBOTS, RobotSpec, dh_flange_pose, get_robot
 from envs.scene import OBJECTS, TASKS, SceneOptions, make_model, scene_ids
+from envs.tasks import ALL_TASKS, OUTCOMES, load
 
 __all__ = [
+    "ALL_TASKS",
     "BASE_GRIPPER",
     "GRIPPERS",
     "GripperSpec",
     "OBJECTS",
+    "OUTCOMES",
     "ROBOTS",
     "RobotSpec",
     "SceneOptions",
@@ -41,6 +46,7 @@ __all__ = [
     "dh_flange_pose",
     "get_gripper",
     "get_robot",
+    "load",
     "make_model",
     "scene_ids",
 ]

@@ -1,0 +1,213 @@
+"""Collect scripted-expert demonstrations into a dataset directory.
+
+    python -m benchmarks.collect --task T --robot R --gripper G --episodes N --out DIR \
+        [--seed S] [--keep-failures] [--batch-size B] [--option KEY=VALUE ...] [--no-progress]
+
+Runs N expert episodes as batches of one compiled program, keeps the successful ones (all
+with --keep-failures), and writes ``dataset.npz`` + ``meta.json`` with
+`dpadapt_jax.data.save_dataset`. ``--option`` overrides a field of the task's config (e.g.
+``--option object=banana``, ``--option platform_h=0.22``). Every argument is checked before
+anything is compiled or written; a problem prints one line to stderr and exits with code 2.
+The last lines printed are ``success_rate=<float> episodes=<n>`` and one ``<outcome>=<count>``
+per outcome.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+EXIT_BAD_INPUT = 2
+EXIT_NO_DATA = 1
+# Episodes per compiled batch: on CPU small batches keep the progress bar moving at no cost
+# in throughput; on GPU throughput grows with the batch (DESIGN.md section 11).
+CPU_BATCH = 16
+GPU_BATCH = 512
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    def error(self, message: str):
+        _fail(f"{self.prog}: error: {message}")
+
+
+def _fail(message: str, code: int = EXIT_BAD_INPUT):
+    print(" ".join(str(message).split()), file=sys.stderr)
+    raise SystemExit(code)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _OneLineParser(prog="benchmarks.collect", description=__doc__.splitlines()[0])
+    parser.add_argument("--task", required=True, help="pick_place, push or pour")
+    parser.add_argument("--robot", required=True, help="franka or kuka")
+    parser.add_argument("--gripper", required=True, help="catalogue id G0..G6")
+    parser.add_argument("--episodes", type=int, required=True, help="expert episodes to run")
+    parser.add_argument("--out", required=True, help="dataset directory (must not hold files)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--keep-failures", action="store_true", help="keep failed episodes too")
+    parser.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help=f"episodes per compiled batch (default {CPU_BATCH} on CPU, {GPU_BATCH} on GPU)",
+    )
+    parser.add_argument(
+        "--option", action="append", default=[], metavar="KEY=VALUE", help="task config field"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def _parse_options(items: list[str]) -> dict:
+    options = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--option {item!r} must look like KEY=VALUE")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        options[key] = tuple(value) if isinstance(value, list) else value
+    return options
+
+
+def _can_write(directory: Path) -> bool:
+    # A probe that leaves no trace (O_TMPFILE where available); os.access alone says yes
+    # to root on read-only or virtual file systems.
+    try:
+        with tempfile.TemporaryFile(dir=directory):
+            return True
+    except OSError:
+        return False
+
+
+def _writable_target(out: Path) -> None:
+    if out.exists():
+        if not out.is_dir():
+            raise ValueError(f"--out {str(out)!r} exists and is not a directory")
+        if any(out.iterdir()):
+            raise ValueError(f"--out {str(out)!r} exists and is not empty")
+        if not _can_write(out):
+            raise ValueError(f"--out {str(out)!r} is not writable")
+        return
+    parent = out.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not _can_write(parent):
+        raise ValueError(f"--out {str(out)!r} cannot be created: {str(parent)!r} is not writable")
+
+
+def validate(args: argparse.Namespace):
+    """Checks every argument without compiling anything; returns the task config."""
+    from envs import GRIPPERS, ROBOTS
+    from envs.scene import check_pairing
+    from envs.tasks import ALL_TASKS, make_config
+
+    if args.task not in ALL_TASKS:
+        raise ValueError(f"unknown --task {args.task!r}; known: {', '.join(sorted(ALL_TASKS))}")
+    if args.robot not in ROBOTS:
+        raise ValueError(f"unknown --robot {args.robot!r}; known: {', '.join(sorted(ROBOTS))}")
+    if args.gripper not in GRIPPERS:
+        raise ValueError(
+            f"unknown --gripper {args.gripper!r}; known: {', '.join(sorted(GRIPPERS))}"
+        )
+    check_pairing(ROBOTS[args.robot], GRIPPERS[args.gripper])
+    if args.episodes < 1:
+        raise ValueError(f"--episodes={args.episodes} is out of range: allowed >= 1")
+    if args.batch_size is not None and args.batch_size < 1:
+        raise ValueError(f"--batch-size={args.batch_size} is out of range: allowed >= 1")
+    config = make_config(args.task, **_parse_options(args.option))
+    _writable_target(Path(args.out))
+    return config
+
+
+def code_version() -> str:
+    """The git commit of this checkout (``-dirty`` if it has changes), else "unknown"."""
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain"], cwd=repo, capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return f"{sha}-dirty" if dirty else sha
+
+
+def _layout_json(layout: dict) -> dict:
+    return {k: [v.start, v.stop] if isinstance(v, slice) else [v, v + 1] for k, v in layout.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        config = validate(args)
+    except ValueError as err:
+        _fail(f"benchmarks.collect: error: {err}")
+
+    import dataclasses
+
+    import jax
+
+    from dpadapt_jax.data import save_dataset
+    from envs import GRIPPERS, load
+    from envs.tasks.base import CONTROL_HZ
+    from envs.tasks.outcomes import OUTCOMES
+    from envs.tasks.rollout import collect_demonstrations
+
+    env = load(args.task, robot=args.robot, gripper=args.gripper, config=config)
+    device = jax.devices()[0].platform
+    batch_size = args.batch_size or (CPU_BATCH if device == "cpu" else GPU_BATCH)
+    result = collect_demonstrations(
+        env,
+        args.episodes,
+        seed=args.seed,
+        batch_size=batch_size,
+        keep_failures=args.keep_failures,
+        progress=not args.no_progress,
+    )
+    kept = int(result.kept.sum())
+    if result.obs.shape[0] > 0:
+        meta = {
+            "task": args.task,
+            "robot": args.robot,
+            "gripper": args.gripper,
+            "seed": args.seed,
+            "control_hz": CONTROL_HZ,
+            "code_version": code_version(),
+            "episodes_run": args.episodes,
+            "episodes_kept": kept,
+            "keep_failures": bool(args.keep_failures),
+            "success_rate": result.success_rate,
+            "outcomes": result.counts,
+            "kept_outcomes": [OUTCOMES[int(c)] for c in result.outcomes[result.kept]],
+            "config": dataclasses.asdict(config),
+            "gripper_spec": dataclasses.asdict(GRIPPERS[args.gripper]),
+            "obs_layout": _layout_json(env.obs_layout),
+            "action_layout": {"translation": [0, 3], "rotation": [3, 6], "width": [6, 7]},
+            "n_substeps": env.n_substeps,
+            "max_steps": env.max_steps,
+            "compile_s": round(result.compile_s, 2),
+            "run_s": round(result.run_s, 2),
+            "jax_version": jax.__version__,
+            "device": device,
+            "batch_size": batch_size,
+        }
+        save_dataset(args.out, result.obs, result.action, result.episode_ends, meta)
+        print(f"wrote {kept} episodes ({result.obs.shape[0]} steps) to {args.out}")
+    print(f"success_rate={result.success_rate:.4f} episodes={args.episodes}")
+    for name in OUTCOMES:
+        print(f"{name}={result.counts[name]}")
+    if result.obs.shape[0] == 0:
+        _fail("benchmarks.collect: error: no episode to keep; nothing written", EXIT_NO_DATA)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

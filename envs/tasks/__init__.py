@@ -1,0 +1,63 @@
+"""Tasks with outcomes, their scripted experts, and the registry behind `envs.load`.
+
+    env = envs.load("pick_place", robot="franka", gripper="G0", platform_h=0.22)
+    state = env.reset(jax.random.PRNGKey(0))            # one episode (batch with `batched`)
+    state = env.step(state, env.expert(state))          # [7] action: flange delta + width
+    envs.tasks.outcomes.classify(state.metrics.outcome)
+
+``gripper`` may also be a sequence (one batched model; ``reset(rng, config=i)`` picks one).
+Keyword options override fields of the task's `default_config()`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from types import ModuleType
+
+from envs.grippers import GripperSpec
+from envs.robots import RobotSpec
+from envs.tasks import outcomes, pick_place, pour, push
+from envs.tasks.base import Task
+from envs.tasks.outcomes import OUTCOMES
+
+ALL_TASKS: dict[str, tuple[ModuleType, type[Task]]] = {
+    "pick_place": (pick_place, pick_place.PickPlace),
+    "push": (push, push.Push),
+    "pour": (pour, pour.Pour),
+}
+
+
+def _module(task: str) -> ModuleType:
+    if task not in ALL_TASKS:
+        raise ValueError(f"task={task!r} is unknown: known tasks are {sorted(ALL_TASKS)}")
+    return ALL_TASKS[task][0]
+
+
+def default_config(task: str):
+    """A fresh default config of ``task``."""
+    return _module(task).default_config()
+
+
+def make_config(task: str, config=None, **overrides):
+    """``config`` (or the default) with ``overrides`` applied; unknown fields are an error."""
+    config = config if config is not None else default_config(task)
+    fields = set(type(config).__dataclass_fields__)
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown {task} option(s) {unknown}: known are {sorted(fields)}")
+    return config.replace(**overrides) if overrides else config
+
+
+def load(
+    task: str,
+    robot: str | RobotSpec = "franka",
+    gripper: str | GripperSpec | Sequence[str | GripperSpec] = "G0",
+    config=None,
+    **options,
+) -> Task:
+    """Builds the environment of ``task`` for ``robot`` and one or several grippers."""
+    _module(task)
+    return ALL_TASKS[task][1](robot, gripper, make_config(task, config, **options))
+
+
+__all__ = ["ALL_TASKS", "OUTCOMES", "Task", "default_config", "load", "make_config", "outcomes"]

@@ -1,0 +1,555 @@
+"""What every task shares: the episode `State`, observations, contact forces, the `Task` base.
+
+A task is built for one robot and G grippers of one model structure (`envs.load`): the G
+scenes are one batched `mjx.Model` (`envs.batching.batch_models`) and each episode carries
+the index of its gripper, so one flat batch of episodes can mix grippers inside one
+compiled program. `Task.reset(rng, config)` and `Task.step(state, action)` are pure
+functions of one episode (Playground style); batch them over episodes with
+`envs.batching.batched` (or `Task.reset_batch` / `Task.step_batch`).
+
+Observation layout (Do = 22; pour appends the cup, Do = 25), world frame, metres:
+
+    [0:3]    flange position                        OBS_FLANGE_POS (flange height: OBS_FLANGE_Z = 2)
+    [3:9]    tool rotation, 6-D: the first two      OBS_FLANGE_ROT  (R[:, 0], R[:, 1]) of the
+             columns of world-from-tool R                           ``tcp`` site frame
+    [9]      jaw opening, measured                  OBS_WIDTH
+    [10:13]  object position (body origin)          OBS_OBJECT_POS
+    [13:19]  object rotation, 6-D as above          OBS_OBJECT_ROT
+    [19:22]  task target                            OBS_TARGET: pick_place the platform top
+             centre (x, y, platform_h); push the goal (start + push_distance along +x);
+             pour the platform top centre under the teapot's start (where it goes back)
+    [22:25]  pour only: the cup mouth centre        OBS_CUP
+
+Actions [Da = 7]: flange displacement (dx, dy, dz, then a rotation vector), world frame, per
+control step (10 Hz), then the jaw opening target (m); executed by `envs.controller`.
+
+Contact forces: MJX keeps constraint forces in ``d._impl.efc_force``; with the elliptic
+friction cone the first row of each contact (``contact.efc_address``) is its normal force
+(N). The gripper-vs-surface force is the sum over the contacts of pads + palm with the
+table and the platform, taken as its maximum over the 20 substeps of a control step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from envs.batching import batch_models, batched
+from envs.controller import (
+    ArmIndex,
+    ControllerConfig,
+    ControllerState,
+    control,
+    flange_pose,
+    init_controller,
+)
+from envs.grippers import GripperSpec, get_gripper
+from envs.robots import RobotSpec, get_robot
+from envs.scene import TIMESTEP, check_pairing, make_model
+from envs.sim import initial_data
+from envs.tasks import outcomes as oc
+
+CONTROL_HZ = 10
+N_SUBSTEPS = round(1.0 / (CONTROL_HZ * TIMESTEP))  # 20 physics steps of 5 ms
+ACTION_SIZE = 7
+
+OBS_FLANGE_POS = slice(0, 3)
+OBS_FLANGE_Z = 2
+OBS_FLANGE_ROT = slice(3, 9)
+OBS_WIDTH = 9
+OBS_OBJECT_POS = slice(10, 13)
+OBS_OBJECT_ROT = slice(13, 19)
+OBS_TARGET = slice(19, 22)
+OBS_CUP = slice(22, 25)
+OBS_SIZE = 22
+
+ACT_TRANSLATION = slice(0, 3)
+ACT_ROTATION = slice(3, 6)
+ACT_WIDTH = 6
+
+
+def obs_layout(with_cup: bool = False) -> dict[str, slice | int]:
+    """Name -> index (or slice) of the observation vector (see the module docstring)."""
+    layout = {
+        "flange_pos": OBS_FLANGE_POS,
+        "flange_z": OBS_FLANGE_Z,
+        "flange_rot6": OBS_FLANGE_ROT,
+        "width": OBS_WIDTH,
+        "object_pos": OBS_OBJECT_POS,
+        "object_rot6": OBS_OBJECT_ROT,
+        "target": OBS_TARGET,
+    }
+    if with_cup:
+        layout["cup"] = OBS_CUP
+    return layout
+
+
+def rot6(r: jax.Array) -> jax.Array:
+    """[6] continuous rotation representation: the first two columns of ``r`` [3, 3]."""
+    return jnp.concatenate([r[:, 0], r[:, 1]])
+
+
+def rot6_to_matrix(v: jax.Array) -> jax.Array:
+    """[3, 3] rotation from a 6-D representation (Gram-Schmidt), inverse of `rot6`."""
+    a = v[:3] / (jnp.linalg.norm(v[:3]) + 1e-12)
+    b = v[3:] - jnp.dot(a, v[3:]) * a
+    b = b / (jnp.linalg.norm(b) + 1e-12)
+    return jnp.stack([a, b, jnp.cross(a, b)], axis=1)
+
+
+def rot_z(yaw: jax.Array) -> jax.Array:
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def tilt_angle(r: jax.Array) -> jax.Array:
+    """Angle (rad) between a body's z axis (column 2 of ``r``) and the world's up axis."""
+    return jnp.arccos(jnp.clip(r[2, 2], -1.0, 1.0))
+
+
+# ---------------------------------------------------------------------------------------
+# Configs
+
+
+def check_range(name: str, value: Any, low: float, high: float) -> None:
+    """Raises ValueError naming ``name`` unless ``low <= value <= high`` (finite)."""
+    ok = isinstance(value, int | float) and math.isfinite(value) and low <= value <= high
+    if not ok:
+        raise ValueError(f"{name}={value!r} is out of range: allowed [{low}, {high}]")
+
+
+def as_tuple(config: Any, *names: str) -> None:
+    """Stores sequence fields of a frozen config as tuples (hashable, JSON-able)."""
+    for name in names:
+        value = getattr(config, name)
+        if not isinstance(value, list | tuple) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value
+        ):
+            raise ValueError(f"{name}={value!r} must be a pair of numbers (x, y)")
+        object.__setattr__(config, name, tuple(float(v) for v in value))
+
+
+def check_int(name: str, value: Any, low: int, high: int) -> None:
+    if not (isinstance(value, int) and not isinstance(value, bool) and low <= value <= high):
+        raise ValueError(f"{name}={value!r} is out of range: allowed integers [{low}, {high}]")
+
+
+# ---------------------------------------------------------------------------------------
+# State
+
+
+@struct.dataclass
+class GripperGeometry:
+    """The true gripper geometry as traced arrays (scalars per episode, or [G] stacked).
+
+    These are what experts (and adaptation code) may read; all lengths in metres.
+    """
+
+    tcp_offset: jax.Array
+    max_opening: jax.Array
+    pad_height: jax.Array
+    pad_width: jax.Array
+    finger_thickness: jax.Array
+    finger_length: jax.Array
+
+    @property
+    def fingertip_offset(self) -> jax.Array:
+        return self.tcp_offset + self.pad_height / 2
+
+    @classmethod
+    def stack(cls, specs: Sequence[GripperSpec]) -> GripperGeometry:
+        fields = [f.name for f in dataclasses.fields(cls)]
+        return cls(
+            **{f: jnp.asarray([getattr(s, f) for s in specs], dtype=jnp.float32) for f in fields}
+        )
+
+
+@struct.dataclass
+class Start:
+    """The episode's initial conditions: sampled object pose and initial flange target.
+
+    object_pos [3]; object_yaw []; flange_pos [3]; flange_rot [3, 3].
+    """
+
+    object_pos: jax.Array
+    object_yaw: jax.Array
+    flange_pos: jax.Array
+    flange_rot: jax.Array
+
+
+@struct.dataclass
+class Metrics:
+    """Per-episode metrics, latched over time (scalars per episode).
+
+    outcome: int32, `outcomes.RUNNING` until decided, then the outcome code (never changes).
+    done_step: int32, the control step (0-based) whose result decided the outcome, else -1.
+    lifted: the object has been held `LIFT_MIN` above its start.
+    poured: pour only: tilted past the pour angle with the spout over the cup.
+    max_surface_force: largest gripper-vs-table/platform normal force so far (N).
+    max_rise: largest object height above its start so far (m).
+    """
+
+    outcome: jax.Array
+    done_step: jax.Array
+    lifted: jax.Array
+    poured: jax.Array
+    max_surface_force: jax.Array
+    max_rise: jax.Array
+
+    @classmethod
+    def initial(cls) -> Metrics:
+        return cls(
+            outcome=jnp.int32(oc.RUNNING),
+            done_step=jnp.int32(-1),
+            lifted=jnp.array(False),
+            poured=jnp.array(False),
+            max_surface_force=jnp.float32(0.0),
+            max_rise=jnp.float32(0.0),
+        )
+
+
+@struct.dataclass
+class State:
+    """One episode. Batched states carry a leading [B] axis on every leaf.
+
+    data: the MJX data; ctrl: the controller's target flange pose; obs: [Do] observation of
+    ``data``; t: int32 control steps taken; config: int32 index into `Task.grippers`;
+    gripper: that gripper's `GripperGeometry`; start: `Start`; metrics: `Metrics`.
+    """
+
+    data: mjx.Data
+    ctrl: ControllerState
+    obs: jax.Array
+    t: jax.Array
+    config: jax.Array
+    gripper: GripperGeometry
+    start: Start
+    metrics: Metrics
+
+    @property
+    def done(self) -> jax.Array:
+        return self.metrics.outcome >= 0
+
+
+@struct.dataclass
+class Signals:
+    """What the physics of one control step tells a task's outcome rules.
+
+    surface_force: max over substeps of the gripper-vs-table/platform normal force (N).
+    pad_force: [2] normal force of the left / right pad on the object at the step's end (N).
+    opening: measured jaw opening (m). tcp: [3] TCP position. object_pos: [3];
+    object_rot: [3, 3]; object_vel: [3] linear velocity (m/s).
+    """
+
+    surface_force: jax.Array
+    pad_force: jax.Array
+    opening: jax.Array
+    tcp: jax.Array
+    object_pos: jax.Array
+    object_rot: jax.Array
+    object_vel: jax.Array
+
+    @property
+    def held(self) -> jax.Array:
+        return jnp.all(self.pad_force > oc.HOLD_FORCE)
+
+    @property
+    def touching(self) -> jax.Array:
+        return jnp.any(self.pad_force > oc.HOLD_FORCE)
+
+
+def _select(pred: jax.Array, on_true, on_false):
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+def solve_flange_ik(
+    m: mjx.Model,
+    d: mjx.Data,
+    idx: ArmIndex,
+    pos: jax.Array,
+    rot: jax.Array,
+    iterations: int = 40,
+) -> mjx.Data:
+    """Arm joints that put the flange at ``pos`` [3] with tool rotation ``rot`` [3, 3].
+
+    Kinematics only (no dynamics): repeated damped-least-squares steps of the controller
+    from the current joints. Returns ``d`` with the new arm ``qpos`` and kinematics updated.
+    """
+    target = ControllerState(pos=pos, rot=rot)
+    arm = idx.ids.arm_qpos
+
+    def body(_, d):
+        d = mjx.com_pos(m, mjx.kinematics(m, d))
+        ctrl, _ = control(m, d, idx, target, jnp.zeros(6), jnp.float32(0.0))
+        return d.replace(qpos=d.qpos.at[arm].set(ctrl[idx.ids.arm_act]))
+
+    d = jax.lax.fori_loop(0, iterations, body, d)
+    return mjx.com_pos(m, mjx.kinematics(m, d))
+
+
+# ---------------------------------------------------------------------------------------
+# The task base
+
+
+class Task:
+    """Base of the task environments (subclasses: PickPlace, Push, Pour).
+
+    Attributes:
+      name: task name (registry key); config: the task's frozen config.
+      robot: `RobotSpec`; grippers: the G `GripperSpec`s (``State.config`` indexes them).
+      mj_models: the G compiled C models; model / model_axes: the batched `mjx.Model` and
+        its ``in_axes`` (`batch_models`); idx: static indices; geometry: `GripperGeometry`
+        [G]; observation_size: Do; action_size: Da = 7; dt: control period (s).
+    """
+
+    name: ClassVar[str] = ""
+    has_cup: ClassVar[bool] = False
+
+    def __init__(self, robot: str | RobotSpec, grippers: Sequence[str | GripperSpec], config: Any):
+        self.robot = get_robot(robot)
+        if isinstance(grippers, str | GripperSpec):
+            grippers = (grippers,)
+        self.grippers = tuple(get_gripper(g) for g in grippers)
+        if not self.grippers:
+            raise ValueError("grippers must name at least one gripper")
+        for g in self.grippers:
+            check_pairing(self.robot, g)
+        self.config = config
+        self.mj_models = [
+            make_model(self.robot, g, task=self.name, **config.scene_options())
+            for g in self.grippers
+        ]
+        self.model, self.model_axes = batch_models(self.mj_models)
+        self._model_leaves, self._model_treedef = jax.tree_util.tree_flatten(self.model)
+        self._model_axes = jax.tree_util.tree_flatten(self.model_axes, is_leaf=lambda x: x is None)[
+            0
+        ]
+        self.idx = ArmIndex.from_model(self.mj_models[0])
+        self.ids = self.idx.ids
+        m0 = self.mj_models[0]
+        self.object_dof = int(m0.jnt_dofadr[m0.body_jntadr[self.ids.object_body]])
+        self.init_data = initial_data(self.mj_models)
+        self.geometry = GripperGeometry.stack(self.grippers)
+        self.controller_config = ControllerConfig()
+        self.observation_size = OBS_SIZE + (3 if self.has_cup else 0)
+        self.action_size = ACTION_SIZE
+        self.dt = 1.0 / CONTROL_HZ
+        self.n_substeps = N_SUBSTEPS
+        self.obs_layout = obs_layout(self.has_cup)
+        self._grip = np.asarray(self.ids.grip_geoms)  # pad_left, pad_right, palm
+        self._surfaces = np.asarray(self.ids.surface_geoms)
+        self._object_geoms = np.asarray(self.ids.object_geoms)
+
+    # -- task hooks -------------------------------------------------------------------
+
+    @property
+    def max_steps(self) -> int:
+        return int(self.config.max_steps)
+
+    @property
+    def signature(self) -> tuple:
+        """Everything the environment is built from (hashable): equal signatures build
+        equal environments, so compiled programs may be shared between them."""
+        return (
+            type(self).__qualname__,
+            self.robot,
+            self.grippers,
+            self.config,
+            self.controller_config,
+        )
+
+    def target(self) -> jax.Array:
+        """[3] the task target of the observation (OBS_TARGET)."""
+        raise NotImplementedError
+
+    def cup(self) -> jax.Array:
+        """[3] the cup mouth (pour only)."""
+        raise NotImplementedError
+
+    def sample_object(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(position [3], yaw []) of the object for one episode."""
+        cfg = self.config
+        k_pos, k_yaw = jax.random.split(rng)
+        nominal = jnp.asarray(self.nominal_object_pos(), dtype=jnp.float32)
+        noise = cfg.position_noise
+        offset = jax.random.uniform(k_pos, (2,), minval=-noise, maxval=noise)
+        yaw = jax.random.uniform(k_yaw, (), minval=-cfg.yaw_noise, maxval=cfg.yaw_noise)
+        return nominal.at[:2].add(offset), yaw
+
+    def nominal_object_pos(self) -> tuple[float, float, float]:
+        raise NotImplementedError
+
+    def setup(self, m: mjx.Model, d: mjx.Data, geometry: GripperGeometry, start: Start) -> mjx.Data:
+        """Task-specific initial state (e.g. push closes the jaws on the object)."""
+        return d
+
+    def events(
+        self, state: State, sig: Signals
+    ) -> tuple[dict[int, jax.Array], dict[str, jax.Array]]:
+        """(terminal events {outcome code: bool}, updated Metrics fields) of one step."""
+        raise NotImplementedError
+
+    def expert(self, state: State) -> jax.Array:
+        """The scripted expert's action [7] (true geometry: ``state.gripper``)."""
+        raise NotImplementedError
+
+    # -- batch helpers ------------------------------------------------------------------
+
+    def model_at(self, config: jax.Array) -> mjx.Model:
+        """The `mjx.Model` of gripper ``config`` (a traced int is fine)."""
+        leaves = [
+            leaf if ax is None else leaf[config]
+            for leaf, ax in zip(self._model_leaves, self._model_axes, strict=True)
+        ]
+        return jax.tree_util.tree_unflatten(self._model_treedef, leaves)
+
+    def reset_batch(self, rngs: jax.Array, configs: jax.Array) -> State:
+        """`reset` over [B] keys and [B] gripper indices."""
+        return batched(self.reset)(rngs, configs)
+
+    def step_batch(self, states: State, actions: jax.Array) -> State:
+        """`step` over [B] states and actions [B, 7]."""
+        return batched(self.step)(states, actions)
+
+    # -- the environment ----------------------------------------------------------------
+
+    def reset(self, rng: jax.Array, config: jax.Array | int = 0) -> State:
+        """A fresh episode of gripper ``config`` with the object pose sampled from ``rng``."""
+        config = jnp.asarray(config, dtype=jnp.int32)
+        m = self.model_at(config)
+        d = jax.tree_util.tree_map(lambda x: x[config], self.init_data)
+        geometry = jax.tree_util.tree_map(lambda x: x[config], self.geometry)
+        pos, yaw = self.sample_object(rng)
+        quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
+        qa = self.ids.object_qpos
+        d = d.replace(qpos=d.qpos.at[qa : qa + 3].set(pos).at[qa + 3 : qa + 7].set(quat))
+        d = mjx.com_pos(m, mjx.kinematics(m, d))
+        home_pos, home_rot = flange_pose(self.idx, d)
+        start = Start(object_pos=pos, object_yaw=yaw, flange_pos=home_pos, flange_rot=home_rot)
+        d = self.setup(m, d, geometry, start)
+        ctrl = init_controller(self.idx, d)
+        start = start.replace(flange_pos=ctrl.pos, flange_rot=ctrl.rot)
+        return State(
+            data=d,
+            ctrl=ctrl,
+            obs=self.observe(d),
+            t=jnp.int32(0),
+            config=config,
+            gripper=geometry,
+            start=start,
+            metrics=Metrics.initial(),
+        )
+
+    def observe(self, d: mjx.Data) -> jax.Array:
+        """[Do] observation of ``d`` (layout in the module docstring)."""
+        ids = self.ids
+        pos, rot = flange_pose(self.idx, d)
+        opening = d.qpos[ids.finger_qpos[0]] + d.qpos[ids.finger_qpos[1]]
+        parts = [
+            pos,
+            rot6(rot),
+            opening[None],
+            d.xpos[ids.object_body],
+            rot6(d.xmat[ids.object_body].reshape(3, 3)),
+            self.target(),
+        ]
+        if self.has_cup:
+            parts.append(self.cup())
+        return jnp.concatenate(parts).astype(jnp.float32)
+
+    def _normal_forces(self, d: mjx.Data) -> jax.Array:
+        contact = d._impl.contact
+        address = jnp.asarray(contact.efc_address)
+        force = d._impl.efc_force[jnp.maximum(address, 0)]
+        return jnp.where(address >= 0, force, 0.0)
+
+    def _between(self, d: mjx.Data, a: np.ndarray, b: np.ndarray) -> jax.Array:
+        g = d._impl.contact.geom
+        g0, g1 = g[:, 0], g[:, 1]
+        return (jnp.isin(g0, a) & jnp.isin(g1, b)) | (jnp.isin(g0, b) & jnp.isin(g1, a))
+
+    def surface_force(self, d: mjx.Data) -> jax.Array:
+        """Total normal force (N) of pads + palm on the table and platform."""
+        mask = self._between(d, self._grip, self._surfaces)
+        return jnp.sum(jnp.where(mask, self._normal_forces(d), 0.0))
+
+    def pad_forces(self, d: mjx.Data) -> jax.Array:
+        """[2] normal force (N) of the left and right pad on the object."""
+        f = self._normal_forces(d)
+        left = self._between(d, self._grip[:1], self._object_geoms)
+        right = self._between(d, self._grip[1:2], self._object_geoms)
+        return jnp.stack([jnp.sum(jnp.where(left, f, 0.0)), jnp.sum(jnp.where(right, f, 0.0))])
+
+    def _healthy(self, d: mjx.Data) -> jax.Array:
+        finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+        finite &= jnp.all(jnp.isfinite(d.xpos))
+        calm = jnp.max(jnp.abs(d.qvel)) < oc.DIVERGENCE_SPEED
+        return finite & calm
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control step (0.1 s) of one episode; decided episodes stay frozen."""
+        m = self.model_at(state.config)
+        d = state.data
+        ctrl, ctrl_state = control(
+            m, d, self.idx, state.ctrl, action[:6], action[ACT_WIDTH], self.controller_config
+        )
+
+        dof = self.object_dof
+
+        def substep(carry, _):
+            d, force, speed = carry
+            d = mjx.step(m, d)
+            force = jnp.maximum(force, self.surface_force(d))
+            speed = jnp.maximum(speed, jnp.linalg.norm(d.qvel[dof : dof + 3]))
+            return (d, force, speed), None
+
+        zero = jnp.float32(0.0)
+        (new_d, surface_force, object_speed), _ = jax.lax.scan(
+            substep, (d.replace(ctrl=ctrl), zero, zero), None, length=self.n_substeps
+        )
+        healthy = self._healthy(new_d) & (object_speed < oc.MAX_OBJECT_SPEED)
+        frozen = state.done
+        keep_old = frozen | ~healthy
+        new_d = _select(keep_old, d, new_d)
+        ctrl_state = _select(keep_old, state.ctrl, ctrl_state)
+
+        ids = self.ids
+        sig = Signals(
+            surface_force=jnp.where(healthy, surface_force, 0.0),
+            pad_force=self.pad_forces(new_d),
+            opening=new_d.qpos[ids.finger_qpos[0]] + new_d.qpos[ids.finger_qpos[1]],
+            tcp=new_d.site_xpos[ids.tcp_site],
+            object_pos=new_d.xpos[ids.object_body],
+            object_rot=new_d.xmat[ids.object_body].reshape(3, 3),
+            object_vel=new_d.qvel[dof : dof + 3],
+        )
+        events, updates = self.events(state, sig)
+        events[oc.SIM_ERROR] = ~healthy
+        events[oc.TIMEOUT] = state.t + 1 >= self.max_steps
+        decided = oc.decide(events)
+        metrics = state.metrics.replace(
+            **updates,
+            max_surface_force=jnp.maximum(state.metrics.max_surface_force, sig.surface_force),
+            max_rise=jnp.maximum(
+                state.metrics.max_rise, sig.object_pos[2] - state.start.object_pos[2]
+            ),
+        )
+        metrics = metrics.replace(
+            outcome=decided, done_step=jnp.where(decided >= 0, state.t, jnp.int32(-1))
+        )
+        metrics = _select(frozen, state.metrics, metrics)
+        return state.replace(
+            data=new_d,
+            ctrl=ctrl_state,
+            obs=self.observe(new_d),
+            t=state.t + 1,
+            metrics=metrics,
+        )

@@ -1,0 +1,155 @@
+"""pour: grasp the teapot on the platform, tilt its spout over the cup, put it back.
+
+Pouring is judged geometrically (no particles): the spout tip (site ``spout_tip``) is "over
+the cup" when it lies inside the cup's opening, shrunk by `CUP_MARGIN`, horizontally, and
+between `MOUTH_BELOW` below and `MOUTH_ABOVE` above the rim; the teapot is "tilted" when the
+angle between its z axis and the vertical exceeds ``pour_angle``.
+
+Outcome rules (thresholds in `envs.tasks.outcomes`; the first step any fires decides):
+
+- collision: pads or palm push on the table or platform with more than ``collision_force``;
+- spill: tilted while the spout tip is not over the cup;
+- drop: the teapot was lifted, no pad touches it, and it is more than 2 cm below its start
+  height (it fell off the jaws or the platform);
+- missed_grasp: the jaws closed on nothing (opening below `MISS_RATIO` x the post's width
+  with neither pad touching the teapot);
+- success: it has poured (tilted with the tip over the cup, latched), and it rests upright
+  (tilt < `UPRIGHT`) on the platform (origin within 1 cm of its start height, inside the
+  footprint, slower than `REST_SPEED`), released.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+
+from envs import props
+from envs.scene import SceneOptions
+from envs.tasks import experts
+from envs.tasks import outcomes as oc
+from envs.tasks.base import Signals, State, Task, as_tuple, check_int, check_range, tilt_angle
+
+TEAPOT_REST = 0.04  # m, origin above the surface (half the pot's height)
+POST_WIDTH = 0.024  # m, grip post across the jaws
+CUP_MARGIN = 0.01  # m, the tip must be this far inside the cup's inner walls
+MOUTH_BELOW = 0.03  # m
+MOUTH_ABOVE = 0.10  # m
+UPRIGHT = math.radians(15.0)
+PLACE_Z_TOL = 0.01  # m
+DROP_DEPTH = 0.02  # m
+TILT_MARGIN = math.radians(12.0)  # the expert tilts this far beyond the pour angle
+POUR_REACH = 0.115  # m, expert: pot centre behind the cup centre (the tilted tip's reach)
+POUR_HEIGHT = 0.07  # m, expert: pot centre above the rim while tilting
+CARRY_HEIGHT = 0.05  # m, expert: lift of the teapot while carrying
+
+
+@dataclasses.dataclass(frozen=True)
+class PourConfig:
+    """pour settings (validated at construction).
+
+    Attributes:
+      platform_h: platform top height (m); the teapot starts and ends there.
+      object_xy: nominal teapot (and platform) position (m).
+      cup_xy: cup centre (m).
+      position_noise: half-range of the uniform teapot offset on the platform (m).
+      yaw_noise: half-range of the uniform teapot yaw (rad).
+      pour_angle: tilt (rad) past which the teapot pours (or spills).
+      max_steps: episode length limit (control steps, 10 Hz).
+      collision_force: gripper-vs-table/platform force that counts as a collision (N).
+    """
+
+    platform_h: float = 0.09
+    object_xy: tuple[float, float] = SceneOptions.object_xy
+    cup_xy: tuple[float, float] = SceneOptions.cup_xy
+    position_noise: float = 0.01
+    yaw_noise: float = math.radians(10.0)
+    pour_angle: float = math.radians(45.0)
+    max_steps: int = 140
+    collision_force: float = oc.DEFAULT_COLLISION_FORCE
+
+    def __post_init__(self):
+        as_tuple(self, "object_xy", "cup_xy")
+        SceneOptions(**self.scene_options())
+        check_range("position_noise", self.position_noise, 0.0, 0.02)
+        check_range("yaw_noise", self.yaw_noise, 0.0, math.radians(30.0))
+        check_range("pour_angle", self.pour_angle, math.radians(20.0), math.radians(75.0))
+        check_int("max_steps", self.max_steps, 1, 10_000)
+        check_range("collision_force", self.collision_force, 0.1, 1000.0)
+
+    def scene_options(self) -> dict:
+        return {
+            "platform_h": self.platform_h,
+            "object_xy": tuple(self.object_xy),
+            "cup_xy": tuple(self.cup_xy),
+        }
+
+    def replace(self, **changes) -> PourConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def default_config() -> PourConfig:
+    """A fresh default config."""
+    return PourConfig()
+
+
+class Pour(Task):
+    name = "pour"
+    has_cup = True
+
+    def nominal_object_pos(self):
+        return (*self.config.object_xy, self.config.platform_h + TEAPOT_REST)
+
+    def target(self) -> jax.Array:
+        c = self.config
+        return jnp.array([c.object_xy[0], c.object_xy[1], c.platform_h], dtype=jnp.float32)
+
+    def cup(self) -> jax.Array:
+        return jnp.array([*self.config.cup_xy, props.CUP_HEIGHT], dtype=jnp.float32)
+
+    def spout_tip(self, object_pos: jax.Array, object_rot: jax.Array) -> jax.Array:
+        return object_pos + object_rot @ jnp.asarray(experts.TEAPOT_SPOUT_TIP)
+
+    def over_cup(self, tip: jax.Array) -> jax.Array:
+        """Whether the spout tip [3] lies in the cup's opening (see the module docstring)."""
+        cup = self.cup()
+        inside = jnp.all(jnp.abs(tip[:2] - cup[:2]) < props.CUP_RADIUS - CUP_MARGIN)
+        return inside & (tip[2] > cup[2] - MOUTH_BELOW) & (tip[2] < cup[2] + MOUTH_ABOVE)
+
+    def events(self, state: State, sig: Signals):
+        c = self.config
+        m = state.metrics
+        pos = sig.object_pos
+        start_z = state.start.object_pos[2]
+        lifted = m.lifted | (sig.held & (pos[2] > start_z + oc.LIFT_MIN))
+        tilt = tilt_angle(sig.object_rot)
+        tilted = tilt > c.pour_angle
+        over = self.over_cup(self.spout_tip(pos, sig.object_rot))
+        poured = m.poured | (tilted & over)
+        half = jnp.asarray(props.PLATFORM_HALF)
+        inside = jnp.all(jnp.abs(pos[:2] - jnp.asarray(c.object_xy)) < half)
+        on_platform = inside & (jnp.abs(pos[2] - (c.platform_h + TEAPOT_REST)) < PLACE_Z_TOL)
+        at_rest = jnp.linalg.norm(sig.object_vel) < oc.REST_SPEED
+        released = ~sig.touching & (sig.opening > POST_WIDTH + oc.RELEASE_MARGIN)
+        events = {
+            oc.COLLISION: sig.surface_force > c.collision_force,
+            oc.DROP: lifted & (pos[2] < start_z - DROP_DEPTH) & ~sig.touching,
+            oc.SPILL: tilted & ~over,
+            oc.MISSED_GRASP: (sig.opening < oc.MISS_RATIO * POST_WIDTH) & ~sig.touching,
+            oc.SUCCESS: poured & (tilt < UPRIGHT) & on_platform & at_rest & released,
+        }
+        return events, {"lifted": lifted, "poured": poured}
+
+    def expert(self, state: State) -> jax.Array:
+        c = self.config
+        return experts.pour(
+            state,
+            (c.cup_xy[0], c.cup_xy[1], props.CUP_HEIGHT),
+            tilt=c.pour_angle + TILT_MARGIN,
+            reach=POUR_REACH,
+            pour_height=POUR_HEIGHT,
+            carry_height=CARRY_HEIGHT,
+            post_width=POST_WIDTH,
+        )

@@ -1,0 +1,139 @@
+"""push: the object starts grasped on the table; slide it >= 12 cm forward (+x) on the table.
+
+At reset the arm is placed by inverse kinematics at the grasp pose of the episode's gripper
+(the pick_place grasp rule, true geometry) with the jaws closed on the object, which rests
+on the table at its sampled pose.
+
+Outcome rules (thresholds in `envs.tasks.outcomes`; the first step any fires decides):
+
+- collision: pads or palm push on the table with more than ``collision_force`` (N);
+- drop: the object left its constraint: it rose more than ``max_rise`` (1 cm) above its
+  start height, i.e. was lifted off the table, or it left the jaws (its centre more than
+  `LOST_DISTANCE` from the TCP horizontally). The issue's outcome list has no separate
+  "lifted" code; lifting the object is the failure of this task, so it is reported as drop;
+- missed_grasp: the jaws closed on nothing (opening below `MISS_RATIO` x the object's width
+  with neither pad touching it);
+- success: the object's x advanced ``push_distance`` beyond its start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from envs.scene import SceneOptions
+from envs.tasks import experts
+from envs.tasks import outcomes as oc
+from envs.tasks.base import (
+    GripperGeometry,
+    Signals,
+    Start,
+    State,
+    Task,
+    as_tuple,
+    check_int,
+    check_range,
+    rot_z,
+    solve_flange_ik,
+)
+from envs.tasks.pick_place import OBJECT_FACTS
+
+LOST_DISTANCE = 0.03  # m; a held 5 cm block sits within ~1 cm of the TCP horizontally
+SQUEEZE = 0.003  # m, initial pad penetration of both pads together (settles in one step)
+PUSH_OVERSHOOT = 0.03  # m, the expert pushes this much beyond push_distance
+
+
+@dataclasses.dataclass(frozen=True)
+class PushConfig:
+    """push settings (validated at construction).
+
+    Attributes:
+      object: "block" or "banana".
+      object_xy: nominal object start position (m).
+      position_noise: half-range of the uniform start offset in x and y (m).
+      yaw_noise: half-range of the uniform start yaw (rad).
+      push_distance: required advance along +x (m).
+      max_rise: largest allowed object rise above its start height (m).
+      max_steps: episode length limit (control steps, 10 Hz).
+      collision_force: gripper-vs-table force that counts as a collision (N).
+    """
+
+    object: str = "block"
+    object_xy: tuple[float, float] = SceneOptions.object_xy
+    position_noise: float = 0.03
+    yaw_noise: float = math.radians(15.0)
+    push_distance: float = 0.12
+    max_rise: float = 0.01
+    max_steps: int = 40
+    collision_force: float = oc.DEFAULT_COLLISION_FORCE
+
+    def __post_init__(self):
+        as_tuple(self, "object_xy")
+        SceneOptions(**self.scene_options())
+        check_range("position_noise", self.position_noise, 0.0, 0.05)
+        check_range("yaw_noise", self.yaw_noise, 0.0, math.pi / 2)
+        check_range("push_distance", self.push_distance, 0.01, 0.25)
+        check_range("max_rise", self.max_rise, 0.001, 0.05)
+        check_int("max_steps", self.max_steps, 1, 10_000)
+        check_range("collision_force", self.collision_force, 0.1, 1000.0)
+        if self.object_xy[0] + self.position_noise + self.push_distance > 0.75:
+            raise ValueError(
+                f"object_xy={self.object_xy!r}: the push ends out of reach; allowed "
+                f"object_xy[0] + position_noise + push_distance <= 0.75"
+            )
+
+    def scene_options(self) -> dict:
+        return {"object": self.object, "object_xy": tuple(self.object_xy)}
+
+    def replace(self, **changes) -> PushConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def default_config() -> PushConfig:
+    """A fresh default config."""
+    return PushConfig()
+
+
+class Push(Task):
+    name = "push"
+
+    def nominal_object_pos(self):
+        return (*self.config.object_xy, OBJECT_FACTS[self.config.object][0])
+
+    def target(self) -> jax.Array:
+        c = self.config
+        x, y = c.object_xy
+        return jnp.array([x + c.push_distance, y, OBJECT_FACTS[c.object][0]], dtype=jnp.float32)
+
+    def setup(self, m: mjx.Model, d: mjx.Data, geometry: GripperGeometry, start: Start):
+        _, height, width, symmetry = OBJECT_FACTS[self.config.object]
+        tcp_z = experts.grasp_tcp_height(jnp.float32(height), jnp.float32(0.0), geometry)
+        rot = rot_z(experts.fold_yaw(start.object_yaw, symmetry)) @ start.flange_rot
+        flange = jnp.array([start.object_pos[0], start.object_pos[1], tcp_z + geometry.tcp_offset])
+        d = solve_flange_ik(m, d, self.idx, flange, rot)
+        ids = self.ids
+        finger = (width - SQUEEZE) / 2
+        qpos = d.qpos.at[ids.finger_qpos].set(finger)
+        ctrl = d.ctrl.at[ids.arm_act].set(d.qpos[ids.arm_qpos]).at[ids.width_act].set(0.0)
+        return mjx.com_pos(m, mjx.kinematics(m, d.replace(qpos=qpos, ctrl=ctrl)))
+
+    def events(self, state: State, sig: Signals):
+        c = self.config
+        width = OBJECT_FACTS[c.object][2]
+        start = state.start.object_pos
+        rise = sig.object_pos[2] - start[2]
+        lost = jnp.linalg.norm(sig.object_pos[:2] - sig.tcp[:2]) > LOST_DISTANCE
+        events = {
+            oc.COLLISION: sig.surface_force > c.collision_force,
+            oc.DROP: (rise > c.max_rise) | lost,
+            oc.MISSED_GRASP: (sig.opening < oc.MISS_RATIO * width) & ~sig.touching,
+            oc.SUCCESS: sig.object_pos[0] - start[0] >= c.push_distance,
+        }
+        return events, {}
+
+    def expert(self, state: State) -> jax.Array:
+        return experts.push(state, self.config.push_distance + PUSH_OVERSHOOT)

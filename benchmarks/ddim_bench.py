@@ -26,7 +26,7 @@ import platform
 import sys
 import time
 
-from benchmarks.projection_bench import _git_sha, _write_atomic
+from benchmarks.projection_bench import _git_sha, _write_atomic, time_compiled
 
 METHODS = ("dp", "dp_ap")
 
@@ -80,26 +80,6 @@ def _inputs(config, batch: int, seed: int):
     return params, normalizer, jnp.asarray(obs), keys, contexts
 
 
-def _timed_calls(compiled, args, repeats: int):
-    import jax
-    import numpy as np
-
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(compiled(*args))
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t0)
-    return dict(
-        first_call_s=first,
-        steady_median_s=float(np.median(times)),
-        steady_min_s=float(np.min(times)),
-        repeats=repeats,
-    ), out
-
-
 def _stats_summary(stats) -> dict:
     import numpy as np
 
@@ -136,7 +116,7 @@ def run_one(preset: str, batch: int, repeats: int, seed: int) -> list[dict]:
     t0 = time.perf_counter()
     compiled = plain.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    timing, _ = _timed_calls(compiled, args, repeats)
+    timing, _ = time_compiled(compiled, args, repeats)
     rows.append(
         dict(common, method="predict_action", compile_s=compile_s, **timing)
         | dict(chunks_per_s=batch / timing["steady_median_s"])
@@ -154,7 +134,7 @@ def run_one(preset: str, batch: int, repeats: int, seed: int) -> list[dict]:
     compile_s = time.perf_counter() - t0
     for name in METHODS:
         args = (params, normalizer, obs, keys, switches[name], contexts)
-        timing, (_, stats) = _timed_calls(compiled, args, repeats)
+        timing, (_, stats) = time_compiled(compiled, args, repeats)
         rows.append(
             dict(common, method=name, compile_s=compile_s, **timing, **_stats_summary(stats))
             | dict(chunks_per_s=batch / timing["steady_median_s"])

@@ -33,13 +33,11 @@ def _git_sha() -> str | None:
     return out.stdout.strip() or None
 
 
-def _time(fn, args, repeats: int) -> dict:
+def time_compiled(compiled, args, repeats: int):
+    """(first call and steady-state timings of ``compiled(*args)``, its last output)."""
     import jax
     import numpy as np
 
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     out = jax.block_until_ready(compiled(*args))
     first_s = time.perf_counter() - t0
@@ -49,12 +47,21 @@ def _time(fn, args, repeats: int) -> dict:
         out = jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
     return dict(
-        compile_s=compile_s,
         first_call_s=first_s,
         steady_median_s=float(np.median(times)),
         steady_min_s=float(np.min(times)),
         repeats=repeats,
     ), out
+
+
+def _time(fn, args, repeats: int) -> dict:
+    import jax
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    timing, out = time_compiled(compiled, args, repeats)
+    return dict(compile_s=compile_s, **timing), out
 
 
 def _summary(stats) -> dict:

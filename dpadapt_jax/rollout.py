@@ -1,0 +1,298 @@
+"""Closed-loop policy rollouts: whole episodes of a diffusion policy in one compiled program.
+
+`make_policy_rollout(env, policy_config, normalizer, n_chunks=..., layout=...)` returns a
+jitted ``run(params, rngs, configs, switches, contexts=None) -> PolicyRollout``. Per episode
+(batched over [B] with `envs.batching.batched`): reset on gripper ``configs[b]``, keep a
+To-step observation history (initialised by repeating the reset observation), then a
+``lax.scan`` over ``n_chunks`` chunks: `dpadapt_jax.methods.constrained_predict` with the
+episode's `MethodSwitch` and `InferenceContext`, its Ta executed actions (steps To - 1 ..
+To - 2 + Ta of the chunk) through ``env.step`` in an inner ``lax.scan``, and the history
+updated with the last To observations. Decided episodes stay frozen (``env.step``), and
+their later chunks add nothing to the statistics.
+
+Method switches and contexts are traced data: one compiled program serves every diffusion
+method, gripper and calibration of one (env signature, policy config, n_chunks, layout,
+settings, record_z). Programs are cached like `envs.tasks.rollout`'s; the normalizer and
+the per-gripper context table are arguments of the program, not constants baked into it.
+
+Contexts: without ``contexts`` each episode's is gathered by ``configs`` from a table [G]
+precomputed in Python (`gripper_contexts`): `adaptation.adaptation_params(base, env.grippers[g])`
+with both grasp widths equal to the object's width, the fingertip offset of gripper g, the
+task's surface (table at z = 0 and its platform, if any) and ``safety_on = 1``.
+
+Grasped flag (documented choice): each chunk sets ``context.grasped`` from the latest state:
+``metrics.lifted`` (latched: held `LIFT_MIN` above its start), or the measured jaw opening
+inside ``[MISS_RATIO * w, w + RELEASE_MARGIN]`` for object width w (the jaws closed on the
+object but not yet lifted). It only matters where ``platform_shift`` is non-zero.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dpadapt_jax import adaptation as ad
+from dpadapt_jax import methods as me
+from dpadapt_jax import normalizer as nz
+from dpadapt_jax import projection as proj
+from dpadapt_jax.config import PolicyConfig
+from envs.batching import batched
+from envs.grippers import BASE_GRIPPER, GripperSpec, get_gripper
+from envs.tasks import outcomes as oc
+from envs.tasks.base import OBS_FLANGE_Z, OBS_WIDTH, Task
+
+_PROGRAMS: dict[tuple, Callable] = {}
+_MAX_PROGRAMS = 8
+DEFAULT_MARGIN = 0.02  # m: the fingers' lateral reach around the platform footprint
+
+
+@struct.dataclass
+class PolicyRollout:
+    """A batch of policy episodes.
+
+    outcome: [B] final outcome codes (undecided -> timeout); length: [B] control steps up to
+    and including the deciding one (T = n_chunks * Ta if undecided); stats: `InferenceStats`
+    [B] accumulated over the chunks run while the episode was undecided (counts summed,
+    violations and penalty maxed); chunks: [B] chunks predicted while undecided;
+    flange_z: [B, T] flange height after each step, or None (``record_z=False``).
+    """
+
+    outcome: jax.Array
+    length: jax.Array
+    stats: me.InferenceStats
+    chunks: jax.Array
+    flange_z: jax.Array | None
+
+
+_MAXED = ("qp_max_violation", "final_violation", "final_safety_violation", "final_penalty")
+
+
+def accumulate_stats(total: me.InferenceStats, new: me.InferenceStats, on) -> me.InferenceStats:
+    """``total`` plus one chunk's ``new`` stats where ``on``: counts add, the rest max."""
+    out = {}
+    for name in total.__dataclass_fields__:
+        a, b = getattr(total, name), getattr(new, name)
+        merged = jnp.maximum(a, b) if name in _MAXED else a + b
+        out[name] = jnp.where(on, merged, a)
+    return me.InferenceStats(**out)
+
+
+def _zero_stats() -> me.InferenceStats:
+    i, f = jnp.int32(0), jnp.float32(0.0)
+    return me.InferenceStats(i, i, i, i, f, i, i, i, i, f, f, f)
+
+
+def object_width(env: Task) -> float:
+    """Width across the jaws of the task's object at the grasp (m)."""
+    from envs.tasks.pick_place import OBJECT_FACTS
+
+    obj = getattr(env.config, "object", None)
+    if env.name == "pick_place" and obj in OBJECT_FACTS:
+        return float(OBJECT_FACTS[obj][2])
+    raise ValueError(
+        f"no default grasp width for task {env.name!r}: pass grasp_width= to make_policy_rollout"
+    )
+
+
+def task_surface(env: Task, margin: float = DEFAULT_MARGIN) -> me.Surface:
+    """The table (z = 0) and the task's platform (if its config has ``platform_h``)."""
+    from envs.props import PLATFORM_HALF
+
+    cfg = env.config
+    height = getattr(cfg, "platform_h", None)
+    if height is None:
+        return me.make_surface()
+    center = getattr(cfg, "platform_xy", None) or cfg.object_xy  # pour: under the teapot
+    return me.make_surface(
+        platform_top=height, platform_center=center, platform_half=PLATFORM_HALF, margin=margin
+    )
+
+
+def gripper_contexts(
+    env: Task,
+    *,
+    base: str | GripperSpec = BASE_GRIPPER,
+    grasp_width: float | None = None,
+    platform_shift: float = 0.0,
+    surface: me.Surface | None = None,
+    rotation_on: float | None = None,
+    eps_safe: float = proj.ProjectionSettings.eps_safe,
+) -> me.InferenceContext:
+    """One `InferenceContext` per gripper of ``env`` (leaves [G]), for `make_policy_rollout`."""
+    base = get_gripper(base)
+    width = object_width(env) if grasp_width is None else float(grasp_width)
+    surface = task_surface(env) if surface is None else surface
+    rotation = float(env.has_cup) if rotation_on is None else rotation_on
+    contexts = [
+        me.make_context(
+            ad.adaptation_params(
+                base,
+                g,
+                grasp_width_base=width,
+                grasp_width_new=width,
+                platform_shift=platform_shift,
+            ),
+            fingertip_offset=g.fingertip_offset,
+            surface=surface,
+            rotation_on=rotation,
+            eps_safe=eps_safe,
+        )
+        for g in env.grippers
+    ]
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *contexts)
+
+
+def make_policy_rollout(
+    env: Task,
+    policy_config: PolicyConfig,
+    normalizer: nz.PolicyNormalizer,
+    *,
+    n_chunks: int,
+    layout: me.ObsLayout,
+    settings: proj.ProjectionSettings | None = None,
+    table: me.InferenceContext | None = None,
+    grasp_width: float | None = None,
+    record_z: bool = True,
+) -> Callable[..., PolicyRollout]:
+    """A jitted ``run(params, rngs [B, 2], configs [B], switches [B], contexts=None)``.
+
+    Args:
+      env: the task (its G grippers; ``configs`` index them).
+      policy_config: the diffusion policy's config; normalizer: its normalizer.
+      n_chunks: chunks per episode (T = n_chunks * Ta control steps).
+      layout: `ObsLayout` of ``env``'s observations.
+      settings: `ProjectionSettings` (default: the defaults).
+      table: per-gripper contexts [G] (default `gripper_contexts(env, grasp_width=...)`),
+        gathered by ``configs`` when ``run`` gets no ``contexts``.
+      grasp_width: object width for the default table and the grasped flag (default: the
+        task object's, `object_width`).
+      record_z: also return the flange z trajectory [B, T].
+
+    ``run`` returns a `PolicyRollout`; ``run.traces()`` counts how often the program was
+    traced (a retrace means a recompile). Method switches / contexts are data: swapping
+    them does not retrace.
+    """
+    if not (isinstance(n_chunks, int) and n_chunks >= 1):
+        raise ValueError(f"n_chunks={n_chunks!r}: allowed integers >= 1")
+    if layout.obs_dim != env.observation_size or policy_config.obs_dim != env.observation_size:
+        raise ValueError(
+            f"obs dims disagree: env {env.observation_size}, layout {layout.obs_dim}, "
+            f"policy {policy_config.obs_dim}"
+        )
+    if policy_config.kind != "diffusion":
+        raise ValueError(f"policy_config.kind={policy_config.kind!r}: expected 'diffusion'")
+    settings = proj.ProjectionSettings() if settings is None else settings
+    width = object_width(env) if grasp_width is None else float(grasp_width)
+    if table is None:
+        table = gripper_contexts(env, grasp_width=width, eps_safe=settings.eps_safe)
+    n_grippers = len(env.grippers)
+    if jax.tree_util.tree_leaves(table)[0].shape[:1] != (n_grippers,):
+        raise ValueError(f"table must have a leading axis of G = {n_grippers} grippers")
+    core = _program(env, policy_config, n_chunks, layout, settings, record_z)
+
+    def run(params, rngs, configs, switches, contexts=None) -> PolicyRollout:
+        configs = jnp.asarray(configs, jnp.int32)
+        batch = configs.shape[0]
+        if rngs.shape[0] != batch or switches.adapt.shape != (batch,):
+            raise ValueError(
+                f"rngs {rngs.shape}, configs {configs.shape} and switches.adapt "
+                f"{switches.adapt.shape} must share the batch size"
+            )
+        return core(
+            params, normalizer, table, jnp.float32(width), rngs, configs, switches, contexts
+        )
+
+    run.traces = core.traces
+    run.n_steps = n_chunks * policy_config.n_action_steps
+    return run
+
+
+def _program(env, config, n_chunks, layout, settings, record_z):
+    key = (env.signature, config, n_chunks, layout, settings, record_z)
+    if key in _PROGRAMS:
+        return _PROGRAMS[key]
+    to, ta = config.n_obs_steps, config.n_action_steps
+    n_steps = n_chunks * ta
+    count = [0]
+
+    def episode(params, normalizer, width, rng, config_index, switch, context):
+        k_reset, k_policy = jax.random.split(rng)
+        state = env.reset(k_reset, config_index)
+        history = jnp.repeat(state.obs[None], to, axis=0)
+
+        def chunk_body(carry, i):
+            state, history, total, n_run = carry
+            opening = state.obs[OBS_WIDTH]
+            closed_on = (opening >= oc.MISS_RATIO * width) & (opening <= width + oc.RELEASE_MARGIN)
+            grasped = (state.metrics.lifted | closed_on).astype(jnp.float32)
+            ctx = context.replace(grasped=grasped)
+            chunk, stats = me.constrained_predict(
+                config,
+                params,
+                normalizer,
+                history,
+                jax.random.fold_in(k_policy, i),
+                switch,
+                ctx,
+                layout=layout,
+                settings=settings,
+            )
+            live = ~state.done
+            total = accumulate_stats(total, stats, live)
+            actions = chunk[to - 1 : to - 1 + ta]
+
+            def step_body(s, a):
+                s = env.step(s, a)
+                return s, (s.obs, s.obs[OBS_FLANGE_Z])
+
+            state, (obs, z) = jax.lax.scan(step_body, state, actions)
+            history = jnp.concatenate([history, obs])[-to:]
+            return (state, history, total, n_run + live.astype(jnp.int32)), z
+
+        init = (state, history, _zero_stats(), jnp.int32(0))
+        (final, _, total, n_run), z = jax.lax.scan(chunk_body, init, jnp.arange(n_chunks))
+        done = final.metrics.done_step
+        return PolicyRollout(
+            outcome=oc.classify(final.metrics.outcome),
+            length=jnp.where(done >= 0, done + 1, n_steps).astype(jnp.int32),
+            stats=total,
+            chunks=n_run,
+            flange_z=z.reshape(n_steps) if record_z else None,
+        )
+
+    def program(params, normalizer, table, width, rngs, configs, switches, contexts):
+        count[0] += 1
+        if contexts is None:
+            contexts = jax.tree_util.tree_map(lambda x: x[configs], table)
+        return batched(episode, in_axes=(None, None, None, 0, 0, 0, 0))(
+            params, normalizer, width, rngs, configs, switches, contexts
+        )
+
+    jitted = jax.jit(program)
+
+    def core(*args):
+        return jitted(*args)
+
+    core.traces = lambda: count[0]
+    if len(_PROGRAMS) >= _MAX_PROGRAMS:
+        _PROGRAMS.pop(next(iter(_PROGRAMS)))
+    _PROGRAMS[key] = core
+    return core
+
+
+def mixed_batch(methods: Sequence[str], num_inference_steps: int, **kwargs: Any) -> me.MethodSwitch:
+    """[B] switches of the named diffusion methods (one per episode)."""
+    return me.stack_switches([me.method_switch(m, num_inference_steps, **kwargs) for m in methods])
+
+
+def timed(run: Callable, *args) -> tuple[PolicyRollout, float]:
+    """(result, wall seconds) of ``run(*args)``, blocking until the outcome is ready."""
+    t0 = time.perf_counter()
+    out = run(*args)
+    jax.block_until_ready(out.outcome)
+    return out, time.perf_counter() - t0

@@ -621,6 +621,10 @@ def test_gradients_stay_finite_on_degenerate_problems():
     def loss(problem):
         return jnp.sum(weights * proj.project_chunk(problem).actions)
 
-    grads = jax.jit(jax.vmap(jax.grad(loss)))(problems)
-    for leaf in jax.tree.leaves(grads):
-        assert np.all(np.isfinite(np.asarray(leaf)))
+    # One problem per call: the vmapped version of this gradient intermittently deadlocked
+    # XLA's CPU runtime here (jax 0.10.2; the computation never returned, at 0% CPU).
+    grad = jax.jit(jax.grad(loss))
+    for i in range(len(pick)):
+        g = grad(jax.tree.map(lambda x, i=i: x[i], problems))
+        for leaf in jax.tree.leaves(g):
+            assert np.all(np.isfinite(np.asarray(leaf)))

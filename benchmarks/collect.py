@@ -21,7 +21,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-EXIT_BAD_INPUT = 2
+from benchmarks._cli import OneLineParser
+from benchmarks._cli import fail as _fail
+
 EXIT_NO_DATA = 1
 # Episodes per compiled batch: on CPU small batches keep the progress bar moving at no cost
 # in throughput; on GPU throughput grows with the batch (DESIGN.md section 11).
@@ -29,18 +31,8 @@ CPU_BATCH = 16
 GPU_BATCH = 512
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    def error(self, message: str):
-        _fail(f"{self.prog}: error: {message}")
-
-
-def _fail(message: str, code: int = EXIT_BAD_INPUT):
-    print(" ".join(str(message).split()), file=sys.stderr)
-    raise SystemExit(code)
-
-
 def _parser() -> argparse.ArgumentParser:
-    parser = _OneLineParser(prog="benchmarks.collect", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="benchmarks.collect", description=__doc__.splitlines()[0])
     parser.add_argument("--task", required=True, help="pick_place, push or pour")
     parser.add_argument("--robot", required=True, help="franka or kuka")
     parser.add_argument("--gripper", required=True, help="catalogue id G0..G6")

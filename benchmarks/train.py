@@ -13,24 +13,14 @@ from __future__ import annotations
 import argparse
 import sys
 
+from benchmarks._cli import OneLineParser
+from benchmarks._cli import fail as _fail
 from dpadapt_jax import config as cfg
 from dpadapt_jax.data import load_dataset
 
-EXIT_BAD_INPUT = 2
-
-
-class _OneLineParser(argparse.ArgumentParser):
-    def error(self, message: str):
-        _fail(f"{self.prog}: error: {message}")
-
-
-def _fail(message: str):
-    print(" ".join(str(message).split()), file=sys.stderr)
-    raise SystemExit(EXIT_BAD_INPUT)
-
 
 def _parser() -> argparse.ArgumentParser:
-    parser = _OneLineParser(prog="benchmarks.train", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="benchmarks.train", description=__doc__.splitlines()[0])
     parser.add_argument("--task", required=True, help="task name; must match the dataset's")
     parser.add_argument("--data", required=True, help="dataset directory (dataset.npz, meta.json)")
     parser.add_argument("--out", required=True, help="run directory: checkpoints/ and log.jsonl")

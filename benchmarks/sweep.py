@@ -1,43 +1,605 @@
-"""`python -m benchmarks.sweep`: success-rate sweeps over methods x gripper grids.
+"""Success-rate sweeps: methods x grippers of one scene -> CSV, Markdown table and PNG.
 
-The compiled evaluation loop and the CSV/Markdown/PNG outputs are built on top of the tasks,
-the policy and the projection (tracked in the project's issues). Until then this entry point
-lists what the benchmark can already build: robots, the gripper catalogue and the tasks.
+    python -m benchmarks.sweep                      # the small default sweep (shipped policies)
+    python -m benchmarks.sweep --task pick_place --robot franka --object block \\
+        --platform-h 0.09 --grippers G0,G1,G2,G3,G4,G5 --methods all --episodes 100 \\
+        --out results/sweeps/case1.csv
+    python -m benchmarks.sweep --grid tcp_offset=0.06:0.24:10,max_opening=0.06:0.12:4 \\
+        --methods dp,dp_adapt,dp_proj,dp_ap --episodes 100 --out results/sweeps/heatmap.csv
+    python -m benchmarks.sweep --config smoke       # the CI configuration
+
+Every episode of every cell runs inside compiled programs (`dpadapt_jax.rollout`): the
+diffusion methods share one program (methods are traced switches), ``bc`` runs its network
+in the same loop, ``oracle`` runs the task's scripted expert with the true geometry. Episode
+e of every cell uses the same key (``episode_keys(seed, e)``): the same initial state and
+noise for every method and gripper (common random numbers), and a cell's result does not
+depend on which other cells share its batch. Batches have a fixed size per program, so a
+resumed sweep computes exactly what an uninterrupted one does.
+
+After every batch the CSV (schema: `benchmarks.report`), the Markdown table and the PNG are
+rewritten atomically. Rerunning with the same ``--out`` skips the finished cells; a cell of
+the same key with other settings (episodes, seed, policy) is an error. Everything is checked
+before anything is compiled or written: bad input prints one line and exits with code 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import math
+import os
 import sys
+import time
+from pathlib import Path
+
+from benchmarks import report
+from benchmarks._cli import OneLineParser, fail
+
+TASK_OBJECTS = {"pick_place": ("block", "banana"), "push": ("block", "banana"), "pour": ("teapot",)}
+POLICY_ROOT = Path("results") / "policies"
+DEFAULT_OUT = Path("out") / "sweep.csv"
+DEFAULTS = dict(  # the no-argument sweep: <= 5 minutes on 2 CPU cores
+    task="pick_place",
+    robot="franka",
+    object=None,
+    platform_h=None,
+    grippers="G0,G1,G4",
+    grid=None,
+    methods="dp,dp_ap,oracle",
+    episodes=8,
+    seed=0,
+    max_steps=None,
+    batch=None,
+)
+CONFIGS = {  # --config presets; explicit arguments override them
+    "default": {},
+    "smoke": dict(grippers="G0,G1", methods="dp,dp_ap,bc,oracle", episodes=2, max_steps=16),
+}
+DEFAULT_BATCH = {"cpu": 64, "gpu": 4096}
 
 
-def catalogue_table() -> str:
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    gripper: int  # index into the sweep's grippers
+    method: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    """A validated sweep."""
+
+    task: str
+    robot: str
+    object: str
+    platform_h: float | None
+    grippers: tuple  # GripperSpec
+    methods: tuple[str, ...]
+    episodes: int
+    seed: int
+    max_steps: int | None
+    batch: int
+    checkpoint: Path | None  # diffusion policy (None if no diffusion method)
+    bc_checkpoint: Path | None
+    out: Path
+
+    def options(self) -> dict:
+        """Task config overrides."""
+        opts = {}
+        if self.task != "pour":
+            opts["object"] = self.object
+        if self.platform_h is not None:
+            opts["platform_h"] = self.platform_h
+        if self.max_steps is not None:
+            opts["max_steps"] = self.max_steps
+        return opts
+
+
+def _parser() -> argparse.ArgumentParser:
+    from dpadapt_jax.methods import METHODS
     from envs import GRIPPERS, ROBOTS, TASKS
+    from envs.grippers import GRID_FIELDS
 
-    lines = [
-        "robots: "
-        + ", ".join(
-            f"{r.name} (payload {r.payload} kg, max tool {r.max_tool_mass} kg)"
-            for r in ROBOTS.values()
-        ),
-        "tasks: " + ", ".join(TASKS),
-        "",
-        f"{'id':<4}{'tcp_offset':>11}{'max_opening':>12}{'mass':>7}  robots",
-    ]
-    for g in GRIPPERS.values():
-        robots = [r.name for r in ROBOTS.values() if g.mass <= r.max_tool_mass]
-        lines.append(
-            f"{g.name:<4}{g.tcp_offset:>11.4f}{g.max_opening:>12.3f}{g.mass:>7.2f}  "
-            + ",".join(robots)
+    p = OneLineParser(
+        prog="benchmarks.sweep",
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="\n".join(__doc__.splitlines()[1:10]),
+    )
+    p.add_argument("--config", default="default", help=f"preset: {', '.join(CONFIGS)}")
+    p.add_argument("--task", help=f"one of {', '.join(TASKS)} (default pick_place)")
+    p.add_argument("--robot", help=f"one of {', '.join(ROBOTS)} (default franka)")
+    p.add_argument("--object", help="pick_place/push: block or banana; pour: teapot")
+    p.add_argument("--platform-h", type=float, help="platform height (m), pick_place and pour")
+    p.add_argument("--grippers", help=f"comma list of catalogue ids ({', '.join(GRIPPERS)})")
+    p.add_argument(
+        "--grid",
+        help="gripper grid from G0, per field a value or start:stop:count, e.g. "
+        "tcp_offset=0.06:0.24:10,max_opening=0.06:0.12:4; fields: " + ", ".join(GRID_FIELDS),
+    )
+    p.add_argument("--methods", help=f"comma list or 'all': {', '.join(METHODS)}")
+    p.add_argument("--episodes", type=int, help="episodes per cell")
+    p.add_argument("--seed", type=int, help="episode keys (default 0)")
+    p.add_argument("--max-steps", type=int, help="episode length limit (default: the task's)")
+    p.add_argument(
+        "--batch", type=int, help="episodes per compiled call (default 64 CPU, 4096 GPU)"
+    )
+    p.add_argument(
+        "--checkpoint", help="diffusion policy (default results/policies/TASK/diffusion)"
+    )
+    p.add_argument("--bc-checkpoint", help="BC policy (default results/policies/TASK/bc)")
+    p.add_argument("--out", default=str(DEFAULT_OUT), help="CSV path (.md and .png beside it)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    return p
+
+
+def parse_grid(text: str) -> list[dict[str, float]]:
+    """``field=v|start:stop:count,...`` -> the product of the values, as dicts."""
+    import itertools
+
+    import numpy as np
+
+    from envs.grippers import GRID_FIELDS
+
+    axes: dict[str, list[float]] = {}
+    for part in text.split(","):
+        name, sep, values = part.partition("=")
+        name = name.strip()
+        if not sep or not values:
+            raise ValueError(
+                f"--grid entry {part!r}: expected field=value or field=start:stop:count"
+            )
+        if name not in GRID_FIELDS:
+            raise ValueError(f"--grid field {name!r} is unknown: known {', '.join(GRID_FIELDS)}")
+        if name in axes:
+            raise ValueError(f"--grid field {name!r} is given twice")
+        bits = values.split(":")
+        try:
+            if len(bits) == 1:
+                axes[name] = [float(bits[0])]
+            elif len(bits) == 3:
+                start, stop, count = float(bits[0]), float(bits[1]), int(bits[2])
+                if not 1 <= count <= 1000:
+                    raise ValueError
+                axes[name] = [float(round(v, 6)) for v in np.linspace(start, stop, count)]
+            else:
+                raise ValueError
+        except ValueError:
+            raise ValueError(
+                f"--grid {name}={values!r}: expected a number or start:stop:count "
+                "(count an integer in [1, 1000])"
+            ) from None
+    return [dict(zip(axes, combo, strict=True)) for combo in itertools.product(*axes.values())]
+
+
+def _split(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def _check_writable(path: Path) -> None:
+    if path.exists() and path.is_dir():
+        raise ValueError(f"--out {str(path)!r} is a directory: give a .csv path")
+    if path.suffix != ".csv":
+        raise ValueError(f"--out {str(path)!r}: expected a path ending in .csv")
+    folder = path.parent
+    while not folder.exists():
+        folder = folder.parent
+    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {str(path)!r} is not writable ({str(folder)!r} is not)")
+    for p in (path, *report.side_paths(path)):
+        if p.exists() and not os.access(p, os.W_OK):
+            raise ValueError(f"--out: {str(p)!r} is not writable")
+
+
+def _check_policy(path: Path, task: str, kind: str, obs_dim: int, flag: str) -> None:
+    from dpadapt_jax import checkpoint
+
+    if not path.exists():
+        raise ValueError(f"{flag} {str(path)!r} does not exist")
+    try:
+        meta = checkpoint.read_meta(path)
+    except Exception as err:  # orbax raises several types for a non-checkpoint
+        raise ValueError(f"{flag} {str(path)!r} is not a policy checkpoint ({err})") from None
+    trained = meta.get("dataset", {}).get("task")
+    pc = meta["policy_config"]
+    if trained != task:
+        raise ValueError(f"{flag} {str(path)!r} was trained on task {trained!r}, not {task!r}")
+    if pc["kind"] != kind:
+        raise ValueError(f"{flag} {str(path)!r} is a {pc['kind']} policy, expected {kind}")
+    if pc["obs_dim"] != obs_dim:
+        raise ValueError(
+            f"{flag} {str(path)!r} takes observations of {pc['obs_dim']}, {task} has {obs_dim}"
         )
-    return "\n".join(lines)
+
+
+def build_spec(args: argparse.Namespace) -> Spec:
+    """Validate the arguments (no compiling, nothing written); ValueError on bad input."""
+    from dpadapt_jax import methods as me
+    from envs import GRIPPERS, ROBOTS, TASKS, get_gripper
+    from envs.grippers import grid_gripper
+    from envs.scene import check_pairing
+
+    if args.config not in CONFIGS:
+        raise ValueError(f"unknown --config {args.config!r}; known: {', '.join(CONFIGS)}")
+    given = {k: getattr(args, k) for k in DEFAULTS}
+    preset = {**DEFAULTS, **CONFIGS[args.config]}
+    if given["grid"] is not None and given["grippers"] is None:
+        preset["grippers"] = None  # a grid alone replaces the default grippers
+    v = {k: given[k] if given[k] is not None else preset[k] for k in DEFAULTS}
+
+    if v["task"] not in TASKS:
+        raise ValueError(f"unknown --task {v['task']!r}; known: {', '.join(TASKS)}")
+    if v["robot"] not in ROBOTS:
+        raise ValueError(f"unknown --robot {v['robot']!r}; known: {', '.join(ROBOTS)}")
+    objects = TASK_OBJECTS[v["task"]]
+    obj = v["object"] or objects[0]
+    if obj not in objects:
+        raise ValueError(f"--object {obj!r} is not one of {v['task']}'s: {', '.join(objects)}")
+    if v["platform_h"] is not None and v["task"] == "push":
+        raise ValueError("--platform-h: push has no platform (pick_place and pour do)")
+
+    grippers = []
+    for name in _split(v["grippers"] or ""):
+        if name not in GRIPPERS:
+            raise ValueError(
+                f"unknown gripper {name!r} in --grippers; known: {', '.join(GRIPPERS)}"
+            )
+        grippers.append(get_gripper(name))
+    if v["grid"]:
+        grippers += [grid_gripper(**values) for values in parse_grid(v["grid"])]
+    if not grippers:
+        raise ValueError("no grippers: give --grippers and/or --grid")
+    names = [g.name for g in grippers]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--grippers/--grid name a gripper twice: {names}")
+    for g in grippers:
+        check_pairing(ROBOTS[v["robot"]], g)
+
+    methods = list(me.METHODS) if v["methods"] == "all" else _split(v["methods"] or "")
+    if not methods:
+        raise ValueError("--methods is empty")
+    for m in methods:
+        me.get_method(m)  # unknown names list the known ones
+    if len(set(methods)) != len(methods):
+        raise ValueError(f"--methods names a method twice: {methods}")
+    for name, low, high in (("episodes", 1, 100_000), ("batch", 1, 1_000_000)):
+        value = v[name]
+        if value is not None and not low <= value <= high:
+            raise ValueError(f"--{name}={value} is out of range: allowed [{low}, {high}]")
+    if not 0 <= v["seed"] < 2**31:
+        raise ValueError(f"--seed={v['seed']} is out of range: allowed [0, 2**31 - 1]")
+    if v["max_steps"] is not None and not 1 <= v["max_steps"] <= 10_000:
+        raise ValueError(f"--max-steps={v['max_steps']} is out of range: allowed [1, 10000]")
+
+    from envs.tasks import make_config
+
+    overrides = {} if v["task"] == "pour" else {"object": obj}
+    if v["platform_h"] is not None:
+        overrides["platform_h"] = v["platform_h"]
+    if v["max_steps"] is not None:
+        overrides["max_steps"] = v["max_steps"]
+    make_config(v["task"], **overrides)  # validates platform_h and the rest
+    obs_dim = me.obs_layout(v["task"] == "pour").obs_dim
+
+    kinds = {me.get_method(m).kind for m in methods}
+    ckpt = bc_ckpt = None
+    if "diffusion" in kinds:
+        ckpt = Path(args.checkpoint or POLICY_ROOT / v["task"] / "diffusion")
+        _check_policy(ckpt, v["task"], "diffusion", obs_dim, "--checkpoint")
+    if "bc" in kinds:
+        bc_ckpt = Path(args.bc_checkpoint or POLICY_ROOT / v["task"] / "bc")
+        _check_policy(bc_ckpt, v["task"], "bc", obs_dim, "--bc-checkpoint")
+    out = Path(args.out)
+    _check_writable(out)
+    batch = v["batch"]
+    if batch is None:
+        import jax
+
+        batch = DEFAULT_BATCH["cpu" if jax.default_backend() == "cpu" else "gpu"]
+    spec = Spec(
+        task=v["task"],
+        robot=v["robot"],
+        object=obj,
+        platform_h=v["platform_h"] if v["task"] != "push" else None,
+        grippers=tuple(grippers),
+        methods=tuple(methods),
+        episodes=v["episodes"],
+        seed=v["seed"],
+        max_steps=v["max_steps"],
+        batch=batch,
+        checkpoint=ckpt,
+        bc_checkpoint=bc_ckpt,
+        out=out,
+    )
+    _check_existing(spec)
+    return spec
+
+
+def _scene_platform(spec: Spec) -> float | None:
+    """The platform height actually simulated (the task default where not given)."""
+    if spec.task == "push":
+        return None
+    if spec.platform_h is not None:
+        return spec.platform_h
+    from envs.tasks import default_config
+
+    return default_config(spec.task).platform_h
+
+
+def _checkpoint_label(path: Path | None) -> str:
+    from dpadapt_jax import checkpoint
+
+    return f"{path.as_posix()}@{checkpoint.latest_step(path)}"
+
+
+def cell_key(spec: Spec, cell: Cell) -> tuple[str, ...]:
+    g = spec.grippers[cell.gripper]
+    return (
+        spec.task,
+        spec.robot,
+        spec.object,
+        report.length(_scene_platform(spec)),
+        g.name,
+        report.length(g.tcp_offset),
+        report.length(g.max_opening),
+        cell.method,
+    )
+
+
+def _cell_checkpoint(spec: Spec, method: str) -> str:
+    from dpadapt_jax import methods as me
+
+    kind = me.get_method(method).kind
+    if kind == "oracle":
+        return "expert"
+    return _checkpoint_label(spec.checkpoint if kind == "diffusion" else spec.bc_checkpoint)
+
+
+def _check_existing(spec: Spec) -> None:
+    rows = report.read_rows(spec.out)  # ValueError for a foreign or corrupt CSV
+    if not rows:
+        return
+    by_key = {report.row_key(r): r for r in rows}
+    for cell in cells_of(spec):
+        row = by_key.get(cell_key(spec, cell))
+        if row is None:
+            continue
+        want = {
+            "episodes": str(spec.episodes),
+            "seed": str(spec.seed),
+            "checkpoint": _cell_checkpoint(spec, cell.method),
+        }
+        for field, value in want.items():
+            if row[field] != value:
+                raise ValueError(
+                    f"--out {str(spec.out)!r} already holds {cell.method} on "
+                    f"{spec.grippers[cell.gripper].name} with {field}={row[field]!r}, "
+                    f"not {value!r}: use another --out"
+                )
+
+
+def cells_of(spec: Spec) -> list[Cell]:
+    """The sweep's cells, in table order (method-major, as the paper's rows)."""
+    return [Cell(g, m) for m in spec.methods for g in range(len(spec.grippers))]
+
+
+# --------------------------------------------------------------------------- running
+
+
+def _device_name() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    return "cpu" if d.platform == "cpu" else d.device_kind
+
+
+class _Runner:
+    """The compiled programs of one sweep and how to run a batch of (cell, episode) pairs."""
+
+    def __init__(self, spec: Spec):
+        import jax
+
+        import envs
+        from dpadapt_jax import checkpoint
+        from dpadapt_jax import methods as me
+        from dpadapt_jax import rollout as ro
+        from envs.tasks.rollout import make_scripted_rollout
+
+        self.spec = spec
+        self.env = envs.load(spec.task, spec.robot, list(spec.grippers), **spec.options())
+        self.layout = me.obs_layout(self.env.has_cup)
+        self.policies = {}
+        for kind, path in (("diffusion", spec.checkpoint), ("bc", spec.bc_checkpoint)):
+            if path is not None:
+                config, params, normalizer = checkpoint.load_policy(path)
+                n_chunks = math.ceil(self.env.max_steps / config.n_action_steps)
+                run = ro.make_policy_rollout(
+                    self.env,
+                    config,
+                    normalizer,
+                    n_chunks=n_chunks,
+                    layout=self.layout,
+                    record_z=False,
+                )
+                self.policies[kind] = (config, params, run)
+        self._scripted = None
+        self._make_scripted = lambda: make_scripted_rollout(self.env)
+        self._jax = jax
+
+    def kind(self, method: str) -> str:
+        from dpadapt_jax import methods as me
+
+        return me.get_method(method).kind
+
+    def run(self, kind: str, cells: list[Cell], episodes: list[int], batch: int):
+        """Outcomes [n] and QP violations [n] (nan: no QP) of the (cell, episode) pairs."""
+        import jax.numpy as jnp
+        import numpy as np
+
+        from dpadapt_jax import rollout as ro
+        from envs.tasks.base import ACTION_SIZE
+        from envs.tasks.rollout import episode_keys
+
+        jax = self._jax
+        n = len(cells)
+        pad = batch - n
+        cells = cells + [cells[0]] * pad
+        episodes = episodes + [episodes[0]] * pad
+        keys = episode_keys(self.spec.seed, 0, max(episodes) + 1)[jnp.asarray(episodes)]
+        configs = jnp.asarray([c.gripper for c in cells], jnp.int32)
+        if kind == "oracle":
+            if self._scripted is None:
+                self._scripted = self._make_scripted()
+            steps = self.env.max_steps
+            reset_keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)  # as the policies'
+            out = self._scripted(
+                reset_keys,
+                configs,
+                jnp.zeros((batch, steps, ACTION_SIZE), jnp.float32),
+                jnp.zeros((batch,), bool),
+            )
+            outcome = np.asarray(out.outcome)[:n]
+            return outcome, np.full(n, np.nan)
+        config, params, run = self.policies[kind]
+        names = [c.method if kind == "diffusion" else "bc" for c in cells]
+        switches = ro.mixed_batch(names, config.num_inference_steps)
+        out = run(params, keys, configs, switches)
+        outcome = np.asarray(out.outcome)[:n]
+        projected = np.asarray(out.stats.num_projections)[:n] > 0
+        violation = np.where(projected, np.asarray(out.stats.qp_max_violation)[:n], np.nan)
+        return outcome, violation
+
+
+def _row(spec: Spec, cell: Cell, outcomes, violations, wall_s: float, meta: dict) -> dict:
+    import numpy as np
+
+    from envs.tasks import outcomes as oc
+
+    counts = {name: int(np.sum(outcomes == i)) for i, name in enumerate(oc.OUTCOMES)}
+    n = len(outcomes)
+    low, high = report.wilson(counts["success"], n)
+    key = dict(zip(report.KEY_FIELDS, cell_key(spec, cell), strict=True))
+    finite = violations[np.isfinite(violations)]
+    row = {
+        **key,
+        "episodes": n,
+        "successes": counts["success"],
+        "success_rate": f"{counts['success'] / n:.4f}",
+        "ci_low": f"{low:.4f}",
+        "ci_high": f"{high:.4f}",
+        **{f: counts[f] for f in report.OUTCOME_FIELDS},
+        "qp_max_violation": f"{float(finite.max()):.3e}" if finite.size else "",
+        "seed": spec.seed,
+        "checkpoint": _cell_checkpoint(spec, cell.method),
+        **meta,
+        "wall_s": f"{wall_s:.2f}",
+    }
+    return {f: str(row[f]) for f in report.FIELDS}
+
+
+def batch_size(total: int, limit: int) -> int:
+    """Episodes per call for a program that runs ``total`` episodes in calls of <= ``limit``.
+
+    A function of the whole sweep, not of what is left: a resumed run compiles the same
+    shapes and computes the same numbers. The calls split ``total`` evenly (4200 episodes
+    at limit 4096 run as 2 x 2100, not 4096 + 104 padded to 4096).
+    """
+    calls = math.ceil(total / limit)
+    return math.ceil(total / calls)
+
+
+def run_sweep(spec: Spec, log=print) -> list[dict]:
+    """Run the unfinished cells of ``spec`` (writing after every batch); returns all rows."""
+    import jax
+    import numpy as np
+
+    from benchmarks.projection_bench import _git_sha
+
+    rows = report.read_rows(spec.out)
+    done = {report.row_key(r) for r in rows}
+    all_cells = cells_of(spec)
+    todo = [c for c in all_cells if cell_key(spec, c) not in done]
+    order = {cell_key(spec, c): i for i, c in enumerate(all_cells)}
+
+    def ordered(rs):  # the spec's cells in table order, then any other rows of the file
+        return sorted(rs, key=lambda r: order.get(report.row_key(r), len(order)))
+
+    if not todo:
+        log(f"all {len(all_cells)} cells are in {spec.out}")
+        return ordered(rows)
+    sha = _git_sha()
+    meta = {
+        "git_sha": sha[:12] if sha else "unknown",
+        "jax_version": jax.__version__,
+        "device": _device_name(),
+    }
+    t_build = time.perf_counter()
+    runner = _Runner(spec)
+    log(
+        f"{len(todo)} of {len(all_cells)} cells to run, {spec.episodes} episodes each, on "
+        f"{meta['device']} ({time.perf_counter() - t_build:.1f} s to build the scene)"
+    )
+    for kind in ("diffusion", "bc", "oracle"):
+        kind_cells = [c for c in all_cells if runner.kind(c.method) == kind]
+        if not kind_cells:
+            continue
+        batch = batch_size(len(kind_cells) * spec.episodes, spec.batch)
+        pairs = [
+            (c, e) for c in todo if runner.kind(c.method) == kind for e in range(spec.episodes)
+        ]
+        outcomes: dict[Cell, list] = {}
+        violations: dict[Cell, list] = {}
+        walls: dict[Cell, float] = {}
+        for start in range(0, len(pairs), batch):
+            chunk = pairs[start : start + batch]
+            t0 = time.perf_counter()
+            out, viol = runner.run(kind, [c for c, _ in chunk], [e for _, e in chunk], batch)
+            wall = time.perf_counter() - t0
+            for i, (c, _) in enumerate(chunk):
+                outcomes.setdefault(c, []).append(out[i])
+                violations.setdefault(c, []).append(viol[i])
+                walls[c] = walls.get(c, 0.0) + wall / batch
+            finished = [c for c in outcomes if len(outcomes[c]) == spec.episodes]
+            for c in finished:
+                rows.append(
+                    _row(
+                        spec,
+                        c,
+                        np.array(outcomes.pop(c)),
+                        np.array(violations.pop(c)),
+                        walls.pop(c),
+                        meta,
+                    )
+                )
+            if finished:
+                report.write_all(spec.out, ordered(rows))
+            log(
+                f"{kind}: episodes {start + len(chunk)}/{len(pairs)} in {wall:.1f} s "
+                f"(batch {batch}); {len(rows)} cells written to {spec.out}"
+            )
+    return ordered(rows)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.sweep", description=__doc__)
-    parser.parse_args(argv)
-    print(catalogue_table())
-    print("\nevaluation sweeps: not available yet in this version (see README, Status)")
+    args = _parser().parse_args(argv)
+    try:
+        spec = build_spec(args)
+    except ValueError as err:
+        fail(f"benchmarks.sweep: error: {err}")
+    log = (lambda *a, **k: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    t0 = time.perf_counter()
+    try:
+        rows = run_sweep(spec, log)
+    except KeyboardInterrupt:
+        done = len(report.read_rows(spec.out))
+        print(
+            f"benchmarks.sweep: interrupted; {done} finished cells are in {spec.out}; "
+            "rerun the same command to resume",
+            file=sys.stderr,
+        )
+        return 130
+    print(report.markdown([r for r in rows if r["task"] == spec.task]))
+    md, png = report.side_paths(spec.out)
+    print(f"wrote {spec.out}, {md}, {png} in {time.perf_counter() - t0:.1f} s")
     return 0
 
 

@@ -1,17 +1,21 @@
 """Train a diffusion (or BC) policy on a demonstration dataset, resuming if --out has checkpoints.
 
     python -m benchmarks.train --task pick_place --data DATA_DIR --out RUN_DIR \
-        [--config tiny|default] [--policy diffusion|bc] [--steps N] [--seed S]
+        [--config tiny|small|default] [--policy diffusion|bc] [--steps N] [--seed S] \
+        [--export POLICY_DIR]
 
 Everything (arguments, dataset, configs, an existing run in --out) is checked before anything
 is compiled or written; a problem prints one line to stderr and exits with code 2.
 ``--steps`` sets the schedule length ``total_steps`` (warm-up capped at steps - 1).
+``--export`` then writes the EMA weights, normalizer and configs alone (what
+``python -m benchmarks.sweep --checkpoint`` reads; about a third of a full checkpoint).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from benchmarks._cli import OneLineParser
 from benchmarks._cli import fail as _fail
@@ -29,6 +33,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--policy", default="diffusion", help=f"one of {kinds}")
     parser.add_argument("--steps", type=int, default=None, help="training steps (total_steps)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--export", default=None, help="also write an inference-only policy here")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
@@ -61,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
         if dataset.meta["task"] != args.task:
             raise ValueError(f"--task {args.task!r} but the dataset is of {dataset.meta['task']!r}")
         policy_config, train_config = _configs(args, dataset.obs_dim, dataset.action_dim)
+        if args.export is not None and Path(args.export).exists():
+            raise ValueError(f"--export {args.export!r} already exists")
     except ValueError as err:
         _fail(f"benchmarks.train: error: {err}")
 
@@ -75,6 +82,11 @@ def main(argv: list[str] | None = None) -> int:
     log = read_log(args.out)
     loss = f"{log[-1]['loss']:.4g}" if log else "n/a"
     print(f"trained {policy_config.kind} to step {int(state.step)}, loss {loss}, in {args.out}")
+    if args.export is not None:
+        from dpadapt_jax.checkpoint import export_policy
+
+        step = export_policy(args.out, args.export)
+        print(f"exported the EMA policy of step {step} to {args.export}")
     return 0
 
 

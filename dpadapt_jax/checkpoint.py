@@ -119,6 +119,22 @@ def check_train_config(meta: dict[str, Any], train_config: TrainConfig) -> None:
         raise ValueError("checkpoint does not match the train config: " + "; ".join(diffs))
 
 
+def _local(target: Any) -> Any:
+    """``target``'s array leaves as abstract arrays on this host's first device.
+
+    Orbax would otherwise restore each array onto the devices recorded at save time, and a
+    checkpoint written on a GPU host would not load on a CPU-only one (topology mismatch).
+    """
+    sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def leaf(x):
+        if isinstance(x, np.ndarray) or not hasattr(x, "shape"):
+            return x
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
+
+    return jax.tree.map(leaf, target)
+
+
 def _normalizer_target(config: PolicyConfig) -> dict[str, np.ndarray]:
     obs, act = np.zeros(config.obs_dim, np.float32), np.zeros(config.action_dim, np.float32)
     return {"obs_low": obs, "obs_high": obs, "action_low": act, "action_high": act}
@@ -144,8 +160,8 @@ def restore(
         items = manager.restore(
             step,
             args=ocp.args.Composite(
-                ema_params=ocp.args.StandardRestore(target.ema_params),
-                train=ocp.args.StandardRestore(train_target),
+                ema_params=ocp.args.StandardRestore(_local(target.ema_params)),
+                train=ocp.args.StandardRestore(_local(train_target)),
                 normalizer=ocp.args.StandardRestore(_normalizer_target(policy_config)),
             ),
         )
@@ -185,8 +201,37 @@ def load_policy(
         items = manager.restore(
             latest_step(out_dir),
             args=ocp.args.Composite(
-                ema_params=ocp.args.StandardRestore(params_target),
+                ema_params=ocp.args.StandardRestore(_local(params_target)),
                 normalizer=ocp.args.StandardRestore(_normalizer_target(policy_config)),
             ),
         )
     return policy_config, items.ema_params, nz.from_dict(items.normalizer)
+
+
+def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike) -> int:
+    """Write the latest checkpoint of ``run_dir`` as an inference-only policy under ``dest``.
+
+    ``dest`` gets the same layout (``checkpoints/<step>/``) with the ``ema_params``,
+    ``normalizer`` and ``meta`` items and no ``train`` item (weights, optimiser state), so
+    `load_policy` reads it unchanged while it is about a third of the size. Returns the step.
+    ``dest`` must not hold a checkpoint yet (ValueError).
+    """
+    step = latest_step(run_dir)
+    if step is None:
+        raise ValueError(f"no checkpoint under {str(checkpoint_dir(run_dir))!r}")
+    if latest_step(dest) is not None:
+        raise ValueError(f"{str(dest)!r} already holds a checkpoint")
+    meta = read_meta(run_dir, step)
+    policy_config, ema_params, normalizer = load_policy(run_dir)
+    meta = {**meta, "exported_from_step": step}
+    with _manager(dest, max_to_keep=1) as manager:
+        manager.save(
+            step,
+            args=ocp.args.Composite(
+                ema_params=ocp.args.StandardSave(ema_params),
+                normalizer=ocp.args.StandardSave(nz.to_dict(normalizer)),
+                meta=ocp.args.JsonSave(meta),
+            ),
+        )
+        manager.wait_until_finished()
+    return step

@@ -9,7 +9,11 @@ Presets:
 
 - ``tiny``: a 0.2M-parameter denoiser (down_dims (32, 64), kernel 3) and a short,
   fast-converging schedule (400 steps at lr 3e-3), for CPU tests and CI smoke runs.
-- ``default``: the GPU configuration. down_dims (128, 256, 384), kernel 5, 8 groups and a
+- ``small``: the shipped policies. down_dims (32, 64, 128), kernel 5, a 64-dim step
+  embedding: 1.19M parameters (4.8 MB of float32 EMA weights per task, so the three tasks'
+  policies fit the 20 MB that results/ may hold), trained 20k steps at batch 256 with lr 3e-4
+  (about 850 epochs of a 60-demonstration dataset).
+- ``default``: the larger GPU configuration. down_dims (128, 256, 384), kernel 5, 8 groups and a
   128-dim step embedding are Simple DP3's UNet, whose training scheme the paper says it
   follows: 11.8M parameters against 65.8M for Diffusion Policy's (256, 512, 1024), which
   matters because the denoiser runs K times per chunk for every episode x configuration
@@ -218,6 +222,9 @@ _POLICY_PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType(
                 bc_hidden_dims=(64, 64),
             )
         ),
+        "small": MappingProxyType(
+            dict(down_dims=(32, 64, 128), kernel_size=5, n_groups=8, step_embed_dim=64)
+        ),
         "default": MappingProxyType({}),
     }
 )
@@ -232,6 +239,9 @@ _TRAIN_PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType(
                 checkpoint_every=200,
                 log_every=20,
             )
+        ),
+        "small": MappingProxyType(
+            dict(learning_rate=3e-4, warmup_steps=500, total_steps=20_000, batch_size=256)
         ),
         "default": MappingProxyType({}),
     }

@@ -12,7 +12,8 @@ their later chunks add nothing to the statistics.
 
 Method switches and contexts are traced data: one compiled program serves every diffusion
 method, gripper and calibration of one (env signature, policy config, n_chunks, layout,
-settings, record_z). Programs are cached like `envs.tasks.rollout`'s; the normalizer and
+settings, record_z). A BC policy (``policy_config.kind == "bc"``) runs in the same loop with
+``method_switch("bc")``. Programs are cached like `envs.tasks.rollout`'s; the normalizer and
 the per-gripper context table are arguments of the program, not constants baked into it.
 
 Contexts: without ``contexts`` each episode's is gathered by ``configs`` from a table [G]
@@ -59,7 +60,9 @@ class PolicyRollout:
     and including the deciding one (T = n_chunks * Ta if undecided); stats: `InferenceStats`
     [B] accumulated over the chunks run while the episode was undecided (counts summed,
     violations and penalty maxed); chunks: [B] chunks predicted while undecided;
-    flange_z: [B, T] flange height after each step, or None (``record_z=False``).
+    flange_z: [B, T] flange height after each step, or None (``record_z=False``);
+    obs: [B, T, Do] observation and qpos: [B, T, nq] MuJoCo positions after each step, or
+    None (``record="full"`` records them, for trajectory figures and videos).
     """
 
     outcome: jax.Array
@@ -67,6 +70,8 @@ class PolicyRollout:
     stats: me.InferenceStats
     chunks: jax.Array
     flange_z: jax.Array | None
+    obs: jax.Array | None = None
+    qpos: jax.Array | None = None
 
 
 _MAXED = ("qp_max_violation", "final_violation", "final_safety_violation", "final_penalty")
@@ -88,11 +93,14 @@ def _zero_stats() -> me.InferenceStats:
 
 
 def object_width(env: Task) -> float:
-    """Width across the jaws of the task's object at the grasp (m)."""
+    """Width across the jaws of what the task grasps (m): the object, or pour's grip post."""
     from envs.tasks.pick_place import OBJECT_FACTS
+    from envs.tasks.pour import POST_WIDTH
 
+    if env.name == "pour":
+        return POST_WIDTH
     obj = getattr(env.config, "object", None)
-    if env.name == "pick_place" and obj in OBJECT_FACTS:
+    if env.name in ("pick_place", "push") and obj in OBJECT_FACTS:
         return float(OBJECT_FACTS[obj][2])
     raise ValueError(
         f"no default grasp width for task {env.name!r}: pass grasp_width= to make_policy_rollout"
@@ -158,12 +166,14 @@ def make_policy_rollout(
     table: me.InferenceContext | None = None,
     grasp_width: float | None = None,
     record_z: bool = True,
+    record_full: bool = False,
 ) -> Callable[..., PolicyRollout]:
     """A jitted ``run(params, rngs [B, 2], configs [B], switches [B], contexts=None)``.
 
     Args:
       env: the task (its G grippers; ``configs`` index them).
-      policy_config: the diffusion policy's config; normalizer: its normalizer.
+      policy_config: the policy's config (diffusion, or bc: one forward pass per chunk, run
+        with the ``bc`` switch, i.e. no adaptation and no steps); normalizer: its normalizer.
       n_chunks: chunks per episode (T = n_chunks * Ta control steps).
       layout: `ObsLayout` of ``env``'s observations.
       settings: `ProjectionSettings` (default: the defaults).
@@ -172,6 +182,8 @@ def make_policy_rollout(
       grasp_width: object width for the default table and the grasped flag (default: the
         task object's, `object_width`).
       record_z: also return the flange z trajectory [B, T].
+      record_full: also return the observations [B, T, Do] and qpos [B, T, nq] of every
+        step (memory grows with B x T; meant for a few episodes).
 
     ``run`` returns a `PolicyRollout`; ``run.traces()`` counts how often the program was
     traced (a retrace means a recompile). Method switches / contexts are data: swapping
@@ -184,8 +196,6 @@ def make_policy_rollout(
             f"obs dims disagree: env {env.observation_size}, layout {layout.obs_dim}, "
             f"policy {policy_config.obs_dim}"
         )
-    if policy_config.kind != "diffusion":
-        raise ValueError(f"policy_config.kind={policy_config.kind!r}: expected 'diffusion'")
     settings = proj.ProjectionSettings() if settings is None else settings
     width = object_width(env) if grasp_width is None else float(grasp_width)
     if table is None:
@@ -193,7 +203,7 @@ def make_policy_rollout(
     n_grippers = len(env.grippers)
     if jax.tree_util.tree_leaves(table)[0].shape[:1] != (n_grippers,):
         raise ValueError(f"table must have a leading axis of G = {n_grippers} grippers")
-    core = _program(env, policy_config, n_chunks, layout, settings, record_z)
+    core = _program(env, policy_config, n_chunks, layout, settings, record_z, record_full)
 
     def run(params, rngs, configs, switches, contexts=None) -> PolicyRollout:
         configs = jnp.asarray(configs, jnp.int32)
@@ -212,8 +222,8 @@ def make_policy_rollout(
     return run
 
 
-def _program(env, config, n_chunks, layout, settings, record_z):
-    key = (env.signature, config, n_chunks, layout, settings, record_z)
+def _program(env, config, n_chunks, layout, settings, record_z, record_full):
+    key = (env.signature, config, n_chunks, layout, settings, record_z, record_full)
     if key in _PROGRAMS:
         return _PROGRAMS[key]
     to, ta = config.n_obs_steps, config.n_action_steps
@@ -248,14 +258,18 @@ def _program(env, config, n_chunks, layout, settings, record_z):
 
             def step_body(s, a):
                 s = env.step(s, a)
-                return s, (s.obs, s.obs[OBS_FLANGE_Z])
+                qpos = s.data.qpos if record_full else None
+                return s, (s.obs, s.obs[OBS_FLANGE_Z], qpos)
 
-            state, (obs, z) = jax.lax.scan(step_body, state, actions)
+            state, (obs, z, qpos) = jax.lax.scan(step_body, state, actions)
             history = jnp.concatenate([history, obs])[-to:]
-            return (state, history, total, n_run + live.astype(jnp.int32)), z
+            kept = (z, obs, qpos) if record_full else (z, None, None)
+            return (state, history, total, n_run + live.astype(jnp.int32)), kept
 
         init = (state, history, _zero_stats(), jnp.int32(0))
-        (final, _, total, n_run), z = jax.lax.scan(chunk_body, init, jnp.arange(n_chunks))
+        (final, _, total, n_run), (z, obs, qpos) = jax.lax.scan(
+            chunk_body, init, jnp.arange(n_chunks)
+        )
         done = final.metrics.done_step
         return PolicyRollout(
             outcome=oc.classify(final.metrics.outcome),
@@ -263,6 +277,8 @@ def _program(env, config, n_chunks, layout, settings, record_z):
             stats=total,
             chunks=n_run,
             flange_z=z.reshape(n_steps) if record_z else None,
+            obs=obs.reshape(n_steps, -1) if record_full else None,
+            qpos=qpos.reshape(n_steps, -1) if record_full else None,
         )
 
     def program(params, normalizer, table, width, rngs, configs, switches, contexts):

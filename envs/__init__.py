@@ -9,12 +9,19 @@ Importing `envs` adds ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` u
 user set that flag: with XLA's CPU fusion emitters on, any loop around `mjx.step` (a scan
 over control steps, `lax.map` over envs) ran 30-60x slower on CPU here, growing with the
 depth of the kinematic chain (measured in `results/cpu_physics.json`). The flag has to be in
-place before JAX creates its CPU backend; it has no effect on GPU.
+place before JAX creates its CPU backend; it has no effect on GPU. jaxlib 0.11 no longer
+knows the flag (an unknown XLA flag aborts the process), so it is only added for jaxlib < 0.11.
 """
 
 import os as _os
 
-if "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", ""):
+# jaxlib 0.10.x has the flag; 0.11.2 (the GPU hosts') aborts the process on an unknown XLA
+# flag ("Unknown flag in XLA_FLAGS"), so it is added only where it exists.
+from jaxlib.version import __version__ as _jaxlib_version
+
+if "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", "") and tuple(
+    int(p) for p in _jaxlib_version.split(".")[:2]
+) < (0, 11):
     _os.environ["XLA_FLAGS"] = (
         _os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
     ).strip()

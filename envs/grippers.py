@@ -158,3 +158,37 @@ def get_gripper(gripper: str | GripperSpec) -> GripperSpec:
     if gripper not in GRIPPERS:
         raise ValueError(f"gripper={gripper!r} is unknown: known ids are {sorted(GRIPPERS)}")
     return GRIPPERS[gripper]
+
+
+MIN_GRID_FINGER = 0.024  # m: G4's fingers, the shortest of the catalogue
+GRID_FIELDS = {  # sweepable fields and their short codes in grid gripper names
+    "tcp_offset": "d",
+    "max_opening": "w",
+    "mass": "m",
+    "friction": "mu",
+    "grip_force": "f",
+}
+
+
+def grid_gripper(base: str | GripperSpec = BASE_GRIPPER, **values: float) -> GripperSpec:
+    """A gripper of a sweep grid: ``base`` with some of `GRID_FIELDS` changed.
+
+    The coupled lengths follow the catalogue's own variation (G1-G4 are new fingers on G0's
+    hand): a new ``tcp_offset`` keeps the base palm and changes the finger length, down to
+    `MIN_GRID_FINGER`; below that the palm shortens instead (down to `MIN_PALM_HEIGHT`). A
+    new ``max_opening`` widens the finger travel to at least half the opening. The name is
+    built from the values, e.g. ``d0.150_w0.100``. Out-of-range values raise ValueError.
+    """
+    base = get_gripper(base)
+    unknown = sorted(set(values) - set(GRID_FIELDS))
+    if unknown:
+        raise ValueError(f"grid field {unknown[0]!r} is unknown: known {list(GRID_FIELDS)}")
+    changes = {k: float(v) for k, v in values.items()}
+    if "tcp_offset" in changes:
+        palm = base.tcp_offset - base.adapter - base.finger_length + base.pad_height / 2
+        length = changes["tcp_offset"] - base.adapter - palm + base.pad_height / 2
+        changes["finger_length"] = round(max(length, MIN_GRID_FINGER), 6)
+    if "max_opening" in changes:
+        changes["finger_travel"] = max(base.finger_travel, changes["max_opening"] / 2)
+    name = "_".join(f"{GRID_FIELDS[k]}{float(values[k]):.3f}" for k in GRID_FIELDS if k in values)
+    return base.replace(name=name or base.name, **changes)

@@ -52,6 +52,24 @@ def test_trained_state_round_trips_bit_exactly(bc_run):
     assert_trees_equal(norm2, norm)
 
 
+def test_exported_policy_loads_the_same_and_is_smaller(bc_run, tmp_path):
+    out, state = bc_run
+    dest = tmp_path / "policy"
+    assert checkpoint.export_policy(out, dest) == STEPS
+    config, params, norm = checkpoint.load_policy(dest)
+    assert config == BC
+    assert_trees_equal(params, state.ema_params)
+    assert_trees_equal(norm, nz.fit_policy(OBS, ACTION))
+    assert checkpoint.read_meta(dest)["exported_from_step"] == STEPS
+
+    def size(d):
+        return sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
+
+    assert size(dest) < 0.6 * size(checkpoint.checkpoint_dir(out))
+    with pytest.raises(ValueError, match="already holds"):
+        checkpoint.export_policy(out, dest)
+
+
 def test_diffusion_state_round_trips_bit_exactly(tmp_path):
     state = make_train_state(DIFFUSION, TRAIN)
     norm = nz.fit_policy(OBS, ACTION)

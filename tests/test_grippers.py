@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from envs import GRIPPERS, ROBOTS, GripperSpec, get_gripper, make_model, scene_ids
+from envs.grippers import MIN_GRID_FINGER, MIN_PALM_HEIGHT, grid_gripper
 
 TCP_TOL = 1e-3  # m, the bound (the construction is exact up to float rounding)
 
@@ -121,3 +122,20 @@ def test_every_task_scene_compiles_and_rests(task):
         mujoco.mj_step(m, d)
     assert np.all(np.isfinite(d.qpos))
     assert np.linalg.norm(d.xpos[ids.object_body] - start) < 5e-3  # props rest in place
+
+
+def test_grid_grippers_follow_the_catalogue_and_validate():
+    g = grid_gripper(tcp_offset=GRIPPERS["G1"].tcp_offset)
+    assert g.name == "d0.213" and g.finger_length == pytest.approx(GRIPPERS["G1"].finger_length)
+    assert g.palm_height == pytest.approx(GRIPPERS["G0"].palm_height)
+    short = grid_gripper(tcp_offset=0.06, max_opening=0.12)
+    assert short.name == "d0.060_w0.120" and short.finger_length == MIN_GRID_FINGER
+    assert short.finger_travel == pytest.approx(0.06) and short.palm_height >= MIN_PALM_HEIGHT
+    for tcp in np.linspace(0.06, 0.24, 10):  # the heatmap grid of the reproduction
+        for width in np.linspace(0.06, 0.12, 4):
+            spec = grid_gripper(tcp_offset=tcp, max_opening=width)
+            assert spec.tcp_offset == pytest.approx(tcp)
+    with pytest.raises(ValueError, match="grid field 'colour' is unknown"):
+        grid_gripper(colour=1.0)
+    with pytest.raises(ValueError, match="max_opening=0.3 is out of range"):
+        grid_gripper(max_opening=0.3)

@@ -30,12 +30,13 @@ def run_main(argv):
 BAD_INPUT = {
     "missing dataset": (["--data", "{nowhere}"], "does not exist"),
     "corrupt dataset": (["--data", "{corrupt}"], "lacks required keys"),
-    "unknown config": (["--data", "{data}", "--config", "huge"], "known: tiny, default"),
+    "unknown config": (["--data", "{data}", "--config", "huge"], "known: tiny, small, default"),
     "unknown policy": (["--data", "{data}", "--policy", "gan"], "known: diffusion, bc"),
     "wrong task": (["--data", "{data}", "--task", "pour"], "the dataset is of"),
     "bad steps": (["--data", "{data}", "--steps", "0"], "--steps=0"),
     "bad argument": (["--data", "{data}", "--steps", "many"], "invalid int value"),
     "missing argument": (["--task", "two_mode_lines"], "required"),
+    "existing export": (["--data", "{data}", "--export", "{data}"], "already exists"),
 }
 
 
@@ -77,8 +78,12 @@ def test_valid_run_trains_and_checkpoints(dataset_dir, tmp_path):
         "--steps",
         "3",
         "--no-progress",
+        "--export",
+        str(tmp_path / "policy"),
     ]
     result = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert "trained bc to step 3" in result.stdout
     assert (out / "checkpoints" / "3").is_dir() and (out / "log.jsonl").is_file()
+    assert (tmp_path / "policy" / "checkpoints" / "3" / "ema_params").is_dir()
+    assert not (tmp_path / "policy" / "checkpoints" / "3" / "train").exists()

@@ -1,0 +1,155 @@
+"""benchmarks.sweep: the smoke sweep end to end on the shipped policies, resume, bad input.
+
+One uninterrupted smoke sweep (in-process; its compiled programs are cached for the other
+runs), one killed in a subprocess after its first batch and resumed, and the bad-input
+battery (exit 2, one line, no files).
+"""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from benchmarks import report
+from benchmarks.sweep import main, parse_grid
+
+REPO = Path(__file__).resolve().parents[1]
+POLICIES = REPO / "results" / "policies"
+SMOKE_CELLS = 2 * 4  # G0, G1 x dp, dp_ap, bc, oracle
+
+
+def run_main(argv):
+    try:
+        return main([str(a) for a in argv])
+    except SystemExit as exit_:
+        return exit_.code
+
+
+def rows_without_wall(path):
+    with open(path, newline="") as f:
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "smoke.csv"
+    t0 = time.perf_counter()
+    assert run_main(["--config", "smoke", "--out", out, "--quiet"]) == 0
+    print(f"\nsmoke sweep: {time.perf_counter() - t0:.1f} s")
+    return out
+
+
+def test_smoke_sweep_writes_a_valid_csv_table_and_plot(smoke):
+    rows = report.read_rows(smoke)  # validates every row against the schema
+    assert len(rows) == SMOKE_CELLS
+    assert [r["method"] for r in rows] == ["dp", "dp", "dp_ap", "dp_ap", "bc", "bc"] + [
+        "oracle"
+    ] * 2
+    assert {r["gripper"] for r in rows} == {"G0", "G1"}
+    for r in rows:
+        assert r["episodes"] == "2" and r["seed"] == "0" and r["device"] == "cpu"
+        assert r["task"] == "pick_place" and r["platform_h"] == "0.0900"
+        assert (r["qp_max_violation"] != "") == (r["method"] == "dp_ap")
+        want = "expert" if r["method"] == "oracle" else "results/policies/pick_place/"
+        assert r["checkpoint"].startswith(want)
+    md, png = report.side_paths(smoke)
+    assert "| dp_ap |" in md.read_text()
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_rerun_skips_finished_cells_and_same_seed_is_identical(smoke, tmp_path, capsys):
+    before = smoke.read_bytes()
+    assert run_main(["--config", "smoke", "--out", smoke]) == 0
+    assert "all 8 cells are in" in capsys.readouterr().err
+    assert smoke.read_bytes() == before
+    again = tmp_path / "again.csv"
+    assert run_main(["--config", "smoke", "--out", again, "--quiet"]) == 0
+    assert rows_without_wall(again) == rows_without_wall(smoke)
+
+
+def test_killed_sweep_resumes_to_the_uninterrupted_result(smoke, tmp_path):
+    out = tmp_path / "killed.csv"
+    cmd = [sys.executable, "-m", "benchmarks.sweep", "--config", "smoke", "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 600
+        while not out.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert proc.poll() is None, proc.stderr.read().decode()
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    partial = report.read_rows(out)  # whatever the kill left is a valid CSV
+    assert 0 < len(partial) < SMOKE_CELLS
+    assert run_main(["--config", "smoke", "--out", out, "--quiet"]) == 0
+    assert rows_without_wall(out) == rows_without_wall(smoke)
+
+
+def test_other_settings_on_an_existing_output_are_refused(smoke, capsys):
+    before = smoke.read_bytes()
+    assert run_main(["--config", "smoke", "--out", smoke, "--seed", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "with seed='0', not '1'" in err
+    assert smoke.read_bytes() == before
+
+
+BAD_INPUT = {
+    "unknown task": (["--task", "juggle"], "unknown --task 'juggle'; known: pick_place"),
+    "unknown gripper": (["--grippers", "G0,G9"], "unknown gripper 'G9'"),
+    "unknown method": (["--methods", "dp,magic"], "known"),
+    "malformed grid": (["--grid", "tcp_offset=0.06:0.24"], "start:stop:count"),
+    "unknown grid field": (["--grid", "colour=1"], "--grid field 'colour' is unknown"),
+    "grid out of range": (["--grid", "max_opening=0.3"], "max_opening=0.3 is out of range"),
+    "zero episodes": (["--episodes", "0"], "--episodes=0 is out of range"),
+    "bad number": (["--episodes", "many"], "invalid int value"),
+    "heavy gripper": (["--grippers", "G6"], "G6"),
+    "missing checkpoint": (["--checkpoint", "{nowhere}"], "does not exist"),
+    "not a checkpoint": (["--checkpoint", "{tmp}"], "is not a policy checkpoint"),
+    "other task's policy": (
+        ["--checkpoint", str(POLICIES / "push" / "diffusion")],
+        "was trained on task 'push'",
+    ),
+    "bc as diffusion": (["--checkpoint", str(POLICIES / "pick_place" / "bc")], "is a bc policy"),
+    "unwritable output": (["--out", "{file}/out.csv"], "is not writable"),
+    "not a csv": (["--out", "{tmp}/out.txt"], "ending in .csv"),
+    "platform on push": (["--task", "push", "--platform-h", "0.1"], "push has no platform"),
+    "unknown config": (["--config", "huge"], "unknown --config 'huge'"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_INPUT))
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    places = {"nowhere": tmp_path / "nowhere", "tmp": tmp_path, "file": tmp_path / "file"}
+    template, message = BAD_INPUT[case]
+    argv = [a.format(**places) for a in template]
+    if "--out" not in argv:
+        argv += ["--out", str(tmp_path / "out" / "sweep.csv")]
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    assert run_main(["--config", "smoke", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+
+
+def test_grid_values_and_wilson_intervals():
+    cells = parse_grid("tcp_offset=0.06:0.24:10,max_opening=0.06:0.12:4")
+    assert len(cells) == 40 and cells[0] == {"tcp_offset": 0.06, "max_opening": 0.06}
+    assert cells[-1] == {"tcp_offset": 0.24, "max_opening": 0.12}
+    assert parse_grid("mass=0.9") == [{"mass": 0.9}]
+    # Wilson 95% (z = 1.96): 5/10 -> [0.2366, 0.7634]; 0/10 -> [0, 0.2775]
+    assert report.wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert report.wilson(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+
+
+def test_batches_split_the_sweep_evenly():
+    from benchmarks.sweep import batch_size
+
+    assert batch_size(4200, 4096) == 2100
+    assert batch_size(8, 64) == 8
+    assert batch_size(100, 100) == 100 and batch_size(101, 100) == 51

@@ -81,6 +81,7 @@ class Spec:
     checkpoint: Path | None  # diffusion policy (None if no diffusion method)
     bc_checkpoint: Path | None
     out: Path
+    devices: int = 1
 
     def options(self) -> dict:
         """Task config overrides."""
@@ -127,6 +128,12 @@ def _parser() -> argparse.ArgumentParser:
         "--checkpoint", help="diffusion policy (default results/policies/TASK/diffusion)"
     )
     p.add_argument("--bc-checkpoint", help="BC policy (default results/policies/TASK/bc)")
+    p.add_argument(
+        "--devices", type=int, help="devices to shard each batch over (default: all local)"
+    )
+    p.add_argument("--coordinator", help="multi-host: jax.distributed coordinator host:port")
+    p.add_argument("--num-processes", type=int, help="multi-host: number of processes")
+    p.add_argument("--process-id", type=int, help="multi-host: this process's id")
     p.add_argument("--out", default=str(DEFAULT_OUT), help="CSV path (.md and .png beside it)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
@@ -290,10 +297,14 @@ def build_spec(args: argparse.Namespace) -> Spec:
         _check_policy(bc_ckpt, v["task"], "bc", obs_dim, "--bc-checkpoint")
     out = Path(args.out)
     _check_writable(out)
+    import jax
+
+    available = jax.device_count()
+    devices = available if args.devices is None else args.devices
+    if not 1 <= devices <= available:
+        raise ValueError(f"--devices={devices} is out of range: allowed [1, {available}]")
     batch = v["batch"]
     if batch is None:
-        import jax
-
         batch = DEFAULT_BATCH["cpu" if jax.default_backend() == "cpu" else "gpu"]
     spec = Spec(
         task=v["task"],
@@ -309,6 +320,7 @@ def build_spec(args: argparse.Namespace) -> Spec:
         checkpoint=ckpt,
         bc_checkpoint=bc_ckpt,
         out=out,
+        devices=devices,
     )
     _check_existing(spec)
     return spec
@@ -399,12 +411,13 @@ class _Runner:
         import jax
 
         import envs
-        from dpadapt_jax import checkpoint
+        from dpadapt_jax import checkpoint, sharding
         from dpadapt_jax import methods as me
         from dpadapt_jax import rollout as ro
         from envs.tasks.rollout import make_scripted_rollout
 
         self.spec = spec
+        self.mesh = sharding.batch_mesh(spec.devices) if spec.devices > 1 else None
         self.env = envs.load(spec.task, spec.robot, list(spec.grippers), **spec.options())
         self.layout = me.obs_layout(self.env.has_cup)
         self.policies = {}
@@ -420,7 +433,7 @@ class _Runner:
                     layout=self.layout,
                     record_z=False,
                 )
-                self.policies[kind] = (config, params, run)
+                self.policies[kind] = (config, sharding.replicate(params, self.mesh), run)
         self._scripted = None
         self._make_scripted = lambda: make_scripted_rollout(self.env)
         self._jax = jax
@@ -432,10 +445,10 @@ class _Runner:
 
     def run(self, kind: str, cells: list[Cell], episodes: list[int], batch: int):
         """Outcomes [n] and QP violations [n] (nan: no QP) of the (cell, episode) pairs."""
-        import jax.numpy as jnp
         import numpy as np
 
         from dpadapt_jax import rollout as ro
+        from dpadapt_jax import sharding
         from envs.tasks.base import ACTION_SIZE
         from envs.tasks.rollout import episode_keys
 
@@ -444,28 +457,30 @@ class _Runner:
         pad = batch - n
         cells = cells + [cells[0]] * pad
         episodes = episodes + [episodes[0]] * pad
-        keys = episode_keys(self.spec.seed, 0, max(episodes) + 1)[jnp.asarray(episodes)]
-        configs = jnp.asarray([c.gripper for c in cells], jnp.int32)
+        keys = np.asarray(episode_keys(self.spec.seed, 0, max(episodes) + 1))[episodes]
+        configs = np.asarray([c.gripper for c in cells], np.int32)
+        keys, configs = sharding.shard_batch((np.asarray(keys), configs), self.mesh)
         if kind == "oracle":
             if self._scripted is None:
                 self._scripted = self._make_scripted()
             steps = self.env.max_steps
             reset_keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)  # as the policies'
-            out = self._scripted(
-                reset_keys,
-                configs,
-                jnp.zeros((batch, steps, ACTION_SIZE), jnp.float32),
-                jnp.zeros((batch,), bool),
-            )
-            outcome = np.asarray(out.outcome)[:n]
+            replay = np.zeros((batch, steps, ACTION_SIZE), np.float32)
+            replay, use = sharding.shard_batch((replay, np.zeros((batch,), bool)), self.mesh)
+            out = self._scripted(reset_keys, configs, replay, use)
+            outcome = sharding.gather(out.outcome)[:n]
             return outcome, np.full(n, np.nan)
         config, params, run = self.policies[kind]
         names = [c.method if kind == "diffusion" else "bc" for c in cells]
-        switches = ro.mixed_batch(names, config.num_inference_steps)
+        switches = sharding.shard_batch(
+            ro.mixed_batch(names, config.num_inference_steps), self.mesh
+        )
         out = run(params, keys, configs, switches)
-        outcome = np.asarray(out.outcome)[:n]
-        projected = np.asarray(out.stats.num_projections)[:n] > 0
-        violation = np.where(projected, np.asarray(out.stats.qp_max_violation)[:n], np.nan)
+        outcome, projections, violation = sharding.gather(
+            (out.outcome, out.stats.num_projections, out.stats.qp_max_violation)
+        )
+        outcome, projected = outcome[:n], projections[:n] > 0
+        violation = np.where(projected, violation[:n], np.nan)
         return outcome, violation
 
 
@@ -496,15 +511,16 @@ def _row(spec: Spec, cell: Cell, outcomes, violations, wall_s: float, meta: dict
     return {f: str(row[f]) for f in report.FIELDS}
 
 
-def batch_size(total: int, limit: int) -> int:
+def batch_size(total: int, limit: int, devices: int = 1) -> int:
     """Episodes per call for a program that runs ``total`` episodes in calls of <= ``limit``.
 
     A function of the whole sweep, not of what is left: a resumed run compiles the same
     shapes and computes the same numbers. The calls split ``total`` evenly (4200 episodes
-    at limit 4096 run as 2 x 2100, not 4096 + 104 padded to 4096).
+    at limit 4096 run as 2 x 2100, not 4096 + 104 padded to 4096), rounded up to a multiple
+    of ``devices`` (the padding is masked out).
     """
     calls = math.ceil(total / limit)
-    return math.ceil(total / calls)
+    return math.ceil(math.ceil(total / calls) / devices) * devices
 
 
 def run_sweep(spec: Spec, log=print) -> list[dict]:
@@ -542,7 +558,7 @@ def run_sweep(spec: Spec, log=print) -> list[dict]:
         kind_cells = [c for c in all_cells if runner.kind(c.method) == kind]
         if not kind_cells:
             continue
-        batch = batch_size(len(kind_cells) * spec.episodes, spec.batch)
+        batch = batch_size(len(kind_cells) * spec.episodes, spec.batch, spec.devices)
         pairs = [
             (c, e) for c in todo if runner.kind(c.method) == kind for e in range(spec.episodes)
         ]
@@ -582,6 +598,11 @@ def run_sweep(spec: Spec, log=print) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
+        if args.num_processes is not None and args.num_processes < 1:
+            raise ValueError(f"--num-processes={args.num_processes}: allowed >= 1")
+        from dpadapt_jax import sharding
+
+        sharding.initialize(args.coordinator, args.num_processes, args.process_id)
         spec = build_spec(args)
     except ValueError as err:
         fail(f"benchmarks.sweep: error: {err}")

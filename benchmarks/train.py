@@ -34,6 +34,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=None, help="training steps (total_steps)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--export", default=None, help="also write an inference-only policy here")
+    parser.add_argument("--devices", type=int, default=1, help="split each batch over N devices")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
@@ -75,7 +76,12 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         state = train(
-            policy_config, train_config, args.data, args.out, progress=not args.no_progress
+            policy_config,
+            train_config,
+            args.data,
+            args.out,
+            progress=not args.no_progress,
+            devices=args.devices,
         )
     except ValueError as err:  # an existing run in --out that does not match
         _fail(f"benchmarks.train: error: {err}")

@@ -62,7 +62,7 @@ class PolicyRollout:
     violations and penalty maxed); chunks: [B] chunks predicted while undecided;
     flange_z: [B, T] flange height after each step, or None (``record_z=False``);
     obs: [B, T, Do] observation and qpos: [B, T, nq] MuJoCo positions after each step, or
-    None (``record="full"`` records them, for trajectory figures and videos).
+    None (``record_full=True`` records them, for trajectory figures and videos).
     """
 
     outcome: jax.Array

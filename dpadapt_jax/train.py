@@ -1,7 +1,8 @@
 """Training of the diffusion policy (DDPM eps-MSE) and of the BC baseline (MSE), with resume.
 
 One jitted step (``train_step``) samples a batch of windows on device, takes an AdamW step
-on a warm-up + cosine schedule and updates the EMA weights. Every random draw of step s is a
+on a warm-up + cosine schedule and updates the EMA weights; ``train_steps`` scans n of them
+in one call. Every random draw of step s is a
 function of (seed, s) only (``fold_in``), so a run killed after its checkpoint at step s and
 restarted gives bit-identical weights to an uninterrupted run.
 
@@ -23,9 +24,10 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
-from dpadapt_jax import checkpoint
+from dpadapt_jax import checkpoint, sharding
 from dpadapt_jax import normalizer as nz
 from dpadapt_jax.bc import bc_loss
 from dpadapt_jax.config import PolicyConfig, TrainConfig
@@ -144,15 +146,26 @@ def loss_fn(
 
 
 @functools.partial(
-    jax.jit, static_argnames=("policy_config", "train_config"), donate_argnames="state"
+    jax.jit, static_argnames=("policy_config", "train_config", "mesh"), donate_argnames="state"
 )
 def train_step(
-    policy_config: PolicyConfig, train_config: TrainConfig, state: TrainState, data: TrainData
+    policy_config: PolicyConfig,
+    train_config: TrainConfig,
+    state: TrainState,
+    data: TrainData,
+    mesh: Mesh | None = None,
 ) -> tuple[TrainState, jax.Array]:
-    """One update: batch and noise from fold_in(train key, state.step). Returns (state, loss)."""
+    """One update: batch and noise from fold_in(train key, state.step). Returns (state, loss).
+
+    With a ``mesh`` (`dpadapt_jax.sharding.batch_mesh`) the batch is split over its devices
+    (data parallel; the state is replicated and XLA all-reduces the gradients).
+    """
     key = jax.random.fold_in(_keys(train_config)[1], state.step)
     key_batch, key_loss = jax.random.split(key)
     obs_cond, action = sample_batch(policy_config, data, key_batch, train_config.batch_size)
+    if mesh is not None:
+        split = NamedSharding(mesh, PartitionSpec(sharding.AXIS))
+        obs_cond, action = jax.lax.with_sharding_constraint((obs_cond, action), split)
     loss, grads = jax.value_and_grad(functools.partial(loss_fn, policy_config))(
         state.params, obs_cond, action, key_loss
     )
@@ -163,6 +176,30 @@ def train_step(
     ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.ema_params, params)
     new_state = TrainState(step=state.step + 1, params=params, ema_params=ema, opt_state=opt_state)
     return new_state, loss
+
+
+@functools.partial(
+    jax.jit, static_argnames=("policy_config", "train_config", "n", "mesh"), donate_argnames="state"
+)
+def train_steps(
+    policy_config: PolicyConfig,
+    train_config: TrainConfig,
+    state: TrainState,
+    data: TrainData,
+    n: int,
+    mesh: Mesh | None = None,
+) -> tuple[TrainState, jax.Array]:
+    """``n`` consecutive `train_step`s in one compiled ``lax.scan``: (state, losses [n]).
+
+    The same updates as n calls of `train_step` (each step's draws depend on (seed, step)
+    only); one call per log interval removes the per-step dispatch that bounded small
+    networks at ~85 steps/s on an H200.
+    """
+
+    def body(s, _):
+        return train_step.__wrapped__(policy_config, train_config, s, data, mesh)
+
+    return jax.lax.scan(body, state, None, length=n)
 
 
 def _append_line(path: Path, record: dict[str, Any]) -> None:
@@ -205,18 +242,25 @@ def train(
     out_dir: str | os.PathLike,
     steps: int | None = None,
     progress: bool = True,
+    devices: int = 1,
 ) -> TrainState:
     """Train until ``steps`` updates (default ``total_steps``), resuming from ``out_dir``.
 
     Everything is validated before anything is compiled or written: the dataset, its
     dimensions against ``policy_config``, ``steps`` <= ``total_steps``, and (when ``out_dir``
     has checkpoints) the stored configs and dataset fingerprint; any problem is a ValueError.
+    ``devices`` > 1 splits each batch over that many devices (``batch_size`` must divide).
     Returns the final TrainState (the restored one if ``out_dir`` already reached ``steps``).
     """
     steps = train_config.total_steps if steps is None else steps
     if not isinstance(steps, int) or not 1 <= steps <= train_config.total_steps:
         allowed = f"[1, total_steps={train_config.total_steps}]"
         raise ValueError(f"steps={steps!r} is out of range: allowed {allowed}")
+    mesh = sharding.batch_mesh(devices) if devices != 1 else None
+    if mesh is not None and train_config.batch_size % mesh.size:
+        raise ValueError(
+            f"batch_size={train_config.batch_size} does not divide over devices={devices}"
+        )
     dataset = load_dataset(dataset_dir)
     for name, have in (("obs_dim", dataset.obs_dim), ("action_dim", dataset.action_dim)):
         if getattr(policy_config, name) != have:
@@ -247,22 +291,31 @@ def train(
             )
     # Restored arrays come back committed to a device, fresh ones not; commit both alike so
     # that a resumed run reuses the compiled step instead of compiling it again.
-    state = jax.device_put(state, jax.local_devices()[0])
-    data = make_train_data(policy_config, dataset, normalizer)
+    placement = jax.local_devices()[0] if mesh is None else NamedSharding(mesh, PartitionSpec())
+    state = jax.device_put(state, placement)
+    data = jax.device_put(make_train_data(policy_config, dataset, normalizer), placement)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / LOG_FILE
     start = int(state.step)
     _truncate_log(log_path, start)
     lr_at = learning_rate_schedule(train_config)
 
-    losses = []
     t_last = time.perf_counter()
+    done, pending = start, []
     with tqdm(total=steps, initial=min(start, steps), disable=not progress, unit="step") as bar:
-        for done in range(start + 1, steps + 1):
-            state, loss = train_step(policy_config, train_config, state, data)
-            losses.append(loss)
+        while done < steps:
+            # Up to the next log line, checkpoint or the end: one compiled scan per interval.
+            n = min(
+                train_config.log_every - done % train_config.log_every,
+                train_config.checkpoint_every - done % train_config.checkpoint_every,
+                steps - done,
+            )
+            state, losses = train_steps(policy_config, train_config, state, data, n, mesh)
+            pending.append(losses)
+            done += n
             if done % train_config.log_every == 0 or done == steps:
-                mean_loss = float(jnp.mean(jnp.stack(losses)))
+                losses = jnp.concatenate(pending)
+                mean_loss = float(jnp.mean(losses))
                 now = time.perf_counter()
                 _append_line(
                     log_path,
@@ -271,14 +324,14 @@ def train(
                         "loss": mean_loss,
                         "lr": float(lr_at(done - 1)),
                         "ema_decay": float(ema_decay(train_config, jnp.asarray(done - 1))),
-                        "steps_per_s": len(losses) / (now - t_last),
+                        "steps_per_s": losses.shape[0] / (now - t_last),
                     },
                 )
                 bar.set_postfix(loss=f"{mean_loss:.4g}")
-                losses, t_last = [], now
+                t_last, pending = now, []
             if done % train_config.checkpoint_every == 0 or done == steps:
                 checkpoint.save(
                     out_dir, state, policy_config, train_config, normalizer, dataset_info
                 )
-            bar.update(1)
+            bar.update(n)
     return state

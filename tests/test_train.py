@@ -55,7 +55,7 @@ def test_configs_validate_naming_the_field_and_presets_are_named():
         DIFFUSION.replace(down_dims=(30, 64))
     with pytest.raises(ValueError, match="warmup_steps=400 .*below total_steps"):
         TRAIN.replace(warmup_steps=400)
-    with pytest.raises(ValueError, match="unknown config preset 'huge'; known: tiny, default"):
+    with pytest.raises(ValueError, match="preset 'huge'; known: tiny, small, default"):
         train_config("huge")
     assert DIFFUSION.replace(num_inference_steps=4).num_inference_steps == 4
     assert type(DIFFUSION).from_dict(json.loads(json.dumps(DIFFUSION.to_dict()))) == DIFFUSION

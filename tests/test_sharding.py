@@ -1,0 +1,85 @@
+"""Sharding the sweep over devices: 4 simulated CPU devices give exactly 1 device's cells.
+
+The 4-device run is a subprocess with ``--xla_force_host_platform_device_count=4`` (the
+device count is fixed when JAX starts). With 3 episodes a cell, the BC and oracle batches
+(6 episodes) do not divide over 4 devices: they are padded to 8 and the padding is masked.
+"""
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks import report
+from benchmarks.sweep import main
+from dpadapt_jax import sharding
+
+REPO = Path(__file__).resolve().parents[1]
+ARGS = ["--config", "smoke", "--episodes", "3", "--quiet"]
+
+
+def cells(path):
+    with open(path, newline="") as f:
+        return [{k: v for k, v in r.items() if k not in ("wall_s",)} for r in csv.DictReader(f)]
+
+
+def test_sweep_on_four_devices_matches_one_device(tmp_path):
+    one, four = tmp_path / "one.csv", tmp_path / "four.csv"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    cmd = [sys.executable, "-m", "benchmarks.sweep", *ARGS, "--devices", "4", "--out", str(four)]
+    result = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert main([*ARGS, "--devices", "1", "--out", str(one)]) == 0
+    rows = report.read_rows(four)
+    assert len(rows) == 8 and all(r["episodes"] == "3" for r in rows)
+    assert cells(four) == cells(one)  # every count, interval and QP violation
+
+
+def test_mesh_helpers_pad_and_refuse():
+    mesh = sharding.batch_mesh(1)
+    assert sharding.padded_size(6, mesh) == 6 and sharding.padded_size(6, None) == 6
+    x = sharding.shard_batch(np.arange(6), mesh)
+    np.testing.assert_array_equal(sharding.gather(x), np.arange(6))
+    with pytest.raises(ValueError, match=r"devices=2 is out of range: allowed \[1, 1\]"):
+        sharding.batch_mesh(2)
+
+
+def test_devices_out_of_range_is_bad_input(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([*ARGS, "--devices", "3", "--out", "unused.csv"])
+    assert exit_.value.code == 2
+    assert "--devices=3 is out of range: allowed [1, 1]" in capsys.readouterr().err
+    assert not Path("unused.csv").exists()
+
+
+TRAIN_SCRIPT = """
+import sys, numpy as np, jax
+from dpadapt_jax.config import policy_config, train_config
+from dpadapt_jax.data import save_dataset, two_mode_line_dataset
+from dpadapt_jax.train import train
+obs, action, ends, meta = two_mode_line_dataset(num_episodes=4)
+data = save_dataset(sys.argv[1] + "/data", obs, action, ends, meta)
+pc = policy_config("tiny", obs_dim=obs.shape[1], action_dim=action.shape[1])
+state = train(pc, train_config("tiny"), data, sys.argv[1] + "/run", steps=20, progress=False,
+              devices=int(sys.argv[2]))
+np.savez(sys.argv[1] + "/params.npz", *[np.asarray(x) for x in jax.tree.leaves(state.params)])
+"""
+
+
+def test_data_parallel_training_on_four_devices_matches_one(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    params = {}
+    for devices in (1, 4):
+        folder = tmp_path / str(devices)
+        folder.mkdir()
+        cmd = [sys.executable, "-c", TRAIN_SCRIPT, str(folder), str(devices)]
+        result = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+        assert result.returncode == 0, result.stderr[-2000:]
+        with np.load(folder / "params.npz") as f:
+            params[devices] = [f[k] for k in sorted(f.files, key=lambda k: int(k.split("_")[1]))]
+    for a, b in zip(params[1], params[4], strict=True):  # all-reduce order differs: not bitwise
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)

@@ -1,0 +1,162 @@
+"""`benchmarks.throughput` on CPU: a tiny run of every part but the sweep, bad input, and the
+C MuJoCo + numpy reference agreeing with `env.step`.
+
+One in-process run (batch 2, 3 physics steps, one 8-step policy chunk) compiles the physics
+programs, the policy loop and the policy functions once; the parity test then reuses the
+physics program (`make_scripted_rollout` caches it by environment signature and horizon).
+"""
+
+import json
+import math
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from benchmarks import _cpu_reference as ref
+from benchmarks import throughput as tp
+from envs.tasks.base import ACTION_SIZE
+from envs.tasks.rollout import episode_keys, make_scripted_rollout
+
+STEPS = 3
+BATCH = 2
+ARGS = [
+    "--batch",
+    str(BATCH),
+    "--steps",
+    str(STEPS),
+    "--parts",
+    "physics,loop,sequential,threaded",
+    "--sequential-episodes",
+    "1",
+    "--threaded-batch",
+    str(BATCH),
+    "--repeats",
+    "1",
+    "--loop-chunks",
+    "1",
+    "--fallback-preset",
+    "tiny",
+]
+
+
+def _positive(value) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value) and value > 0
+
+
+@pytest.fixture(scope="module")
+def record(tmp_path_factory):
+    out = tmp_path_factory.mktemp("perf") / "cpu.json"
+    assert tp.main([*ARGS, "--out", str(out)]) == 0
+    with open(out) as f:
+        return json.load(f)
+
+
+def test_record_has_every_measure(record):
+    for key in ("device", "jax_version", "mujoco_version", "command", "policy"):
+        assert record[key], key
+    assert _positive(record["host_cpus"])
+    row = record["per_batch"][str(BATCH)]
+    for key in (
+        "physics_steps_per_s",
+        "physics_env_steps_per_s",
+        "physics_compile_s",
+        "loop_env_steps_per_s",
+        "loop_episodes_per_s",
+        "loop_compile_s",
+        "predict_dp_chunk_s",
+        "predict_dp_ap_chunk_s",
+    ):
+        assert _positive(row[key]), key
+    assert row["physics_steps_per_s"] == pytest.approx(20 * row["physics_env_steps_per_s"])
+    breakdown = row["breakdown"]
+    for key in ("denoiser_s", "physics_s", "denoiser_fraction", "physics_fraction"):
+        assert _positive(breakdown[key]), key
+    assert breakdown["projection_s"] >= 0
+    fractions = [breakdown[k] for k in ("denoiser_fraction", "projection_fraction")]
+    assert sum(fractions) + breakdown["physics_fraction"] == pytest.approx(1.0)
+    for key in (
+        "physics_8grippers_env_steps_per_s",
+        "sequential_episodes_per_s",
+        "threaded_peer_episodes_per_s",
+        "threaded_threads",
+    ):
+        assert _positive(record[key]), key
+    assert record["physics_8grippers"]["batch"] == BATCH
+    assert len(record["physics_8grippers"]["grippers"]) == 8
+    assert record["loop"]["steps_per_episode"] == 8
+    assert record["threaded"]["finite"] and record["threaded"]["batch"] == BATCH
+    # The sweep was not asked for: null, not an error.
+    assert record["case1_sweep_wall_s"] is None and record["case1_sweep_error"] is None
+    assert "loop env-st/s" in tp.table(record)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        ["--batch", "0"],
+        ["--batch", "2,x"],
+        ["--parts", "physics,bogus"],
+        ["--parts", ""],
+        ["--task", "juggle"],
+        ["--steps", "0"],
+        ["--threaded-batch", "0"],
+        ["--policy", "no/such/policy"],
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(bad, tmp_path, capsys):
+    out = tmp_path / "perf.json"
+    with pytest.raises(SystemExit) as err:
+        tp.main([*bad, "--out", str(out)])
+    assert err.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "error" in lines[0]
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_out_must_not_be_a_directory(tmp_path, capsys):
+    with pytest.raises(SystemExit) as err:
+        tp.main(["--parts", "physics", "--out", str(tmp_path)])
+    assert err.value.code == 2
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_plot(record, tmp_path):
+    from benchmarks import plot_throughput
+
+    path = tmp_path / "perf.json"
+    path.write_text(json.dumps(record))
+    assert plot_throughput.main([str(path)]) == 0
+    assert (tmp_path / "perf.png").stat().st_size > 0
+
+
+def test_device_slug():
+    assert tp.device_slug("NVIDIA H100 80GB HBM3") == "nvidia-h100-80gb-hbm3"
+    assert tp.device_slug("cpu") == "cpu"
+
+
+def test_reference_matches_mjx(record):
+    """From the same reset, the C MuJoCo + numpy controller/observation track `env.step`."""
+    env = envs.load("pick_place", gripper="G0")
+    run = make_scripted_rollout(env, STEPS)  # the program the record's run compiled
+    rngs = episode_keys(0, 0, BATCH)
+    actions = np.zeros((BATCH, STEPS, ACTION_SIZE), np.float32)
+    actions[:, :, :3] = np.array([[0.01, -0.005, -0.01], [-0.005, 0.01, -0.02]])[:, None]
+    actions[:, :, 3:6] = [0.02, -0.01, 0.03]
+    actions[:, :, 6] = np.array([0.03, 0.07])[:, None]
+    out = run(rngs, jnp.zeros(BATCH, jnp.int32), jnp.asarray(actions), jnp.ones(BATCH, bool))
+    obs_mjx = np.asarray(out.obs)  # [B, T, Do]: before each action
+    qpos_mjx = np.asarray(out.final.data.qpos)
+    scene = ref.Scene(env, env.mj_models[0])
+    for b in range(BATCH):
+        pos, yaw = env.sample_object(rngs[b])
+        d = mujoco.MjData(scene.model)
+        target = ref.reset(scene, d, np.asarray(pos), float(yaw))
+        for t in range(STEPS):
+            arm = ref.arm_state([scene], [d])
+            obs = ref.observe([scene], arm)[0]
+            np.testing.assert_allclose(obs, obs_mjx[b, t], atol=1e-3 if t else 1e-5)
+            target = ref.step(scene, d, target, actions[b, t], arm)
+        np.testing.assert_allclose(d.qpos, qpos_mjx[b], atol=1e-3)

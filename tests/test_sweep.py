@@ -153,3 +153,15 @@ def test_batches_split_the_sweep_evenly():
     assert batch_size(4200, 4096) == 2100
     assert batch_size(8, 64) == 8
     assert batch_size(100, 100) == 100 and batch_size(101, 100) == 51
+
+
+def test_every_reproduction_command_is_valid_input(tmp_path):
+    from benchmarks import reproduce
+    from benchmarks.sweep import _parser, build_spec
+
+    for name in reproduce.EXPERIMENTS:
+        sweep = reproduce.commands(name, 100, 0, tmp_path)[0]
+        assert sweep[0] == "benchmarks.sweep"
+        spec = build_spec(_parser().parse_args(sweep[1:]))  # validates, compiles nothing
+        assert spec.episodes == 100 and len(spec.methods) >= 4
+    assert not list(tmp_path.iterdir())

@@ -523,6 +523,23 @@ def batch_size(total: int, limit: int, devices: int = 1) -> int:
     return math.ceil(math.ceil(total / calls) / devices) * devices
 
 
+def _tree_dirty() -> bool:
+    """Whether tracked files differ from the commit (the sha alone would not say so)."""
+    import subprocess
+
+    try:
+        out = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return False
+    return bool(out.stdout.strip())
+
+
 def run_sweep(spec: Spec, log=print) -> list[dict]:
     """Run the unfinished cells of ``spec`` (writing after every batch); returns all rows."""
     import jax
@@ -544,7 +561,7 @@ def run_sweep(spec: Spec, log=print) -> list[dict]:
         return ordered(rows)
     sha = _git_sha()
     meta = {
-        "git_sha": sha[:12] if sha else "unknown",
+        "git_sha": (sha[:12] + ("-dirty" if _tree_dirty() else "")) if sha else "unknown",
         "jax_version": jax.__version__,
         "device": _device_name(),
     }

@@ -304,6 +304,7 @@ class Bench:
 
     def __init__(self, plan: Plan):
         self.plan = plan
+        self.save = None  # set by main: writes the record so far
         self._envs: dict[tuple, Any] = {}
         self._policy = None
         self._predict = None
@@ -486,6 +487,8 @@ def part_physics(bench: Bench, record: dict) -> None:
             f"(compile {r['compile_s']:.1f} s)",
             flush=True,
         )
+        if bench.save is not None:
+            bench.save()
     small = [b for b in plan.batches if b <= MAX_8GRIPPER_BATCH]
     if not small:
         record["physics_8grippers"] = None
@@ -1008,13 +1011,21 @@ def main(argv: list[str] | None = None) -> int:
         "threaded": part_threaded,
         "sweep": part_sweep,
     }
+
+    def save() -> dict:  # after every part and every physics batch: a kill keeps the rest
+        full = _merge(old, record, plan.parts) if old is not None else record
+        for row in full["per_batch"].values():
+            row["compile_s"] = {
+                k: row.get(f"{k}_compile_s") for k in ("physics", "loop", "predict")
+            }
+        _write_atomic(str(out), full)
+        return full
+
+    bench.save = save
     for part in plan.parts:
         runners[part](bench, record)
-    if old is not None:
-        record = _merge(old, record, plan.parts)
-    for row in record["per_batch"].values():
-        row["compile_s"] = {k: row.get(f"{k}_compile_s") for k in ("physics", "loop", "predict")}
-    _write_atomic(str(out), record)
+        save()
+    record = save()
     print(table(record))
     with contextlib.suppress(ValueError):
         out = out.relative_to(Path.cwd())

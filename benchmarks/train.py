@@ -34,6 +34,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=None, help="training steps (total_steps)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--export", default=None, help="also write an inference-only policy here")
+    parser.add_argument("--batch-size", type=int, help="override the preset's batch size")
+    parser.add_argument("--learning-rate", type=float, help="override the preset's peak lr")
+    parser.add_argument("--checkpoint-every", type=int, help="override the checkpoint interval")
     parser.add_argument("--devices", type=int, default=1, help="split each batch over N devices")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
@@ -44,6 +47,13 @@ def _configs(args: argparse.Namespace, obs_dim: int, action_dim: int):
         args.config, obs_dim=obs_dim, action_dim=action_dim, kind=args.policy
     )
     overrides = {"seed": args.seed}
+    for flag, field in (
+        ("batch_size", "batch_size"),
+        ("learning_rate", "learning_rate"),
+        ("checkpoint_every", "checkpoint_every"),
+    ):
+        if getattr(args, flag) is not None:
+            overrides[field] = getattr(args, flag)
     if args.steps is not None:
         if args.steps < 1:
             raise ValueError(f"--steps={args.steps} is out of range: allowed >= 1")

@@ -223,7 +223,12 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike) -> int:
         raise ValueError(f"{str(dest)!r} already holds a checkpoint")
     meta = read_meta(run_dir, step)
     policy_config, ema_params, normalizer = load_policy(run_dir)
-    meta = {**meta, "exported_from_step": step}
+    from dpadapt_jax.train import portable_path
+
+    dataset = dict(meta.get("dataset", {}))
+    if "path" in dataset:
+        dataset["path"] = portable_path(dataset["path"])
+    meta = {**meta, "dataset": dataset, "exported_from_step": step}
     with _manager(dest, max_to_keep=1) as manager:
         manager.save(
             step,
@@ -234,4 +239,8 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike) -> int:
             ),
         )
         manager.wait_until_finished()
+    # Orbax's commit markers name the temporary folder it wrote to (a machine path); local
+    # checkpoints are complete without them (the step folder is renamed into place).
+    for marker in (checkpoint_dir(dest) / str(step)).rglob("commit_success.txt"):
+        marker.unlink()
     return step

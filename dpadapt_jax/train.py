@@ -202,6 +202,18 @@ def train_steps(
     return jax.lax.scan(body, state, None, length=n)
 
 
+def portable_path(path: str | os.PathLike) -> str:
+    """``path`` relative to the working directory when inside it, else its last two parts.
+
+    Checkpoints record where their dataset came from without naming the machine's folders.
+    """
+    path = Path(path).absolute()
+    try:
+        return path.relative_to(Path.cwd()).as_posix()
+    except ValueError:
+        return Path(*path.parts[-2:]).as_posix()
+
+
 def _append_line(path: Path, record: dict[str, Any]) -> None:
     # One write() on an O_APPEND descriptor: concurrent readers never see half a line.
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
@@ -272,7 +284,7 @@ def train(
         raise ValueError(f"out_dir {str(out_dir)!r} exists and is not a directory")
     dataset_info = {
         "sha256": dataset.fingerprint,
-        "path": str(Path(dataset_dir).absolute()),
+        "path": portable_path(dataset_dir),
         **{k: dataset.meta[k] for k in ("task", "robot", "gripper", "seed", "control_hz")},
     }
     resume_step = checkpoint.latest_step(out_dir)

@@ -60,7 +60,10 @@ def test_exported_policy_loads_the_same_and_is_smaller(bc_run, tmp_path):
     assert config == BC
     assert_trees_equal(params, state.ema_params)
     assert_trees_equal(norm, nz.fit_policy(OBS, ACTION))
-    assert checkpoint.read_meta(dest)["exported_from_step"] == STEPS
+    meta = checkpoint.read_meta(dest)
+    assert meta["exported_from_step"] == STEPS
+    assert not meta["dataset"]["path"].startswith("/")  # no machine folders in shipped files
+    assert not list(dest.rglob("commit_success.txt"))
 
     def size(d):
         return sum(f.stat().st_size for f in d.rglob("*") if f.is_file())

@@ -367,6 +367,9 @@ class InferenceContext:
       safety_on: [] 0/1, enforce the safety rows.
       rotation_on: [] 0/1, map the tool tilt (pour).
       eps_safe: [] safety margin above the surface (m).
+      command_dz: [] the controller's target flange height minus the measured one (m): the
+        actions are increments of the target, so the QP's paths start there (0 when the
+        caller does not know the target; the rollout sets it every chunk).
     """
 
     adaptation: ad.AdaptationParams
@@ -376,6 +379,7 @@ class InferenceContext:
     safety_on: jax.Array
     rotation_on: jax.Array
     eps_safe: jax.Array
+    command_dz: jax.Array
 
 
 def make_context(
@@ -387,6 +391,7 @@ def make_context(
     safety_on: float | jax.Array = 1.0,
     rotation_on: float | jax.Array = 0.0,
     eps_safe: float | jax.Array = proj.ProjectionSettings.eps_safe,
+    command_dz: float | jax.Array = 0.0,
 ) -> InferenceContext:
     """An `InferenceContext` with float32 leaves."""
 
@@ -401,6 +406,7 @@ def make_context(
         safety_on=f32(safety_on),
         rotation_on=f32(rotation_on),
         eps_safe=f32(eps_safe),
+        command_dz=f32(command_dz),
     )
 
 
@@ -627,7 +633,7 @@ def safety_problem(
     surface_z = jnp.maximum(ends[:-1], ends[1:])
     return proj.make_problem(
         delta,
-        z0=obs_now[layout.flange_z] - context.fingertip_offset,
+        z0=obs_now[layout.flange_z] + context.command_dz - context.fingertip_offset,
         surface_z=jax.lax.stop_gradient(surface_z),
         eps_safe=context.eps_safe,
         safety_on=context.safety_on,

@@ -240,7 +240,9 @@ def _program(env, config, n_chunks, layout, settings, record_z, record_full):
             opening = state.obs[OBS_WIDTH]
             closed_on = (opening >= oc.MISS_RATIO * width) & (opening <= width + oc.RELEASE_MARGIN)
             grasped = (state.metrics.lifted | closed_on).astype(jnp.float32)
-            ctx = context.replace(grasped=grasped)
+            ctx = context.replace(
+                grasped=grasped, command_dz=state.ctrl.pos[2] - state.obs[OBS_FLANGE_Z]
+            )
             chunk, stats = me.constrained_predict(
                 config,
                 params,

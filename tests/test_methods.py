@@ -538,3 +538,17 @@ def test_bc_runs_through_the_same_entry_point_without_steps():
     plain = policy.predict_action(config, params, normalizer, obs, key)
     np.testing.assert_allclose(actions, plain, atol=SAME_PROGRAM_ATOL)
     assert int(stats.num_projections) == 0 and int(stats.num_guidance_steps) == 0
+
+
+def test_safety_rows_start_from_the_commanded_height():
+    """Actions increment the controller's target: the QP's fingertip path starts there."""
+    obs = np.zeros(CFG.obs_dim, np.float32)
+    obs[me.obs_layout().flange_z] = 0.30
+    actions = np.zeros((TA, CFG.action_dim), np.float32)
+    normalizer = nz.fit_policy(
+        np.zeros((4, CFG.obs_dim)), np.tile(np.linspace(-0.05, 0.05, 4)[:, None], (1, 7))
+    )
+    measured = me.safety_problem(actions, obs, _context(0.0), normalizer)
+    lagging = me.safety_problem(actions, obs, _context(0.0).replace(command_dz=-0.012), normalizer)
+    np.testing.assert_allclose(measured.z0, 0.30 - NEW.fingertip_offset, atol=1e-6)
+    np.testing.assert_allclose(lagging.z0, measured.z0 - 0.012, atol=1e-6)

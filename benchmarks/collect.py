@@ -18,10 +18,9 @@ import argparse
 import json
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
-from benchmarks._cli import OneLineParser
+from benchmarks._cli import OneLineParser, can_write_dir, nearest_existing
 from benchmarks._cli import fail as _fail
 
 EXIT_NO_DATA = 1
@@ -67,29 +66,17 @@ def _parse_options(items: list[str]) -> dict:
     return options
 
 
-def _can_write(directory: Path) -> bool:
-    # A probe that leaves no trace (O_TMPFILE where available); os.access alone says yes
-    # to root on read-only or virtual file systems.
-    try:
-        with tempfile.TemporaryFile(dir=directory):
-            return True
-    except OSError:
-        return False
-
-
 def _writable_target(out: Path) -> None:
     if out.exists():
         if not out.is_dir():
             raise ValueError(f"--out {str(out)!r} exists and is not a directory")
         if any(out.iterdir()):
             raise ValueError(f"--out {str(out)!r} exists and is not empty")
-        if not _can_write(out):
+        if not can_write_dir(out):
             raise ValueError(f"--out {str(out)!r} is not writable")
         return
-    parent = out.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir() or not _can_write(parent):
+    parent = nearest_existing(out.parent)
+    if not parent.is_dir() or not can_write_dir(parent):
         raise ValueError(f"--out {str(out)!r} cannot be created: {str(parent)!r} is not writable")
 
 

@@ -67,7 +67,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks._cli import OneLineParser
+from benchmarks._cli import OneLineParser, check_output_file
 from benchmarks._cli import fail as _fail
 
 PROG = "benchmarks.plot_trajectory"
@@ -123,26 +123,6 @@ def _parser() -> argparse.ArgumentParser:
 
 
 # --- validation -------------------------------------------------------------------------------
-
-
-def _can_write(directory: Path) -> bool:
-    # A probe that leaves no trace; os.access alone says yes to root on read-only mounts.
-    try:
-        with tempfile.TemporaryFile(dir=directory):
-            return True
-    except OSError:
-        return False
-
-
-def _check_output(flag: str, path: Path) -> None:
-    """ValueError unless ``path`` (a file) can be written; creates nothing."""
-    if path.exists() and (path.is_dir() or not os.access(path, os.W_OK)):
-        raise ValueError(f"{flag} {str(path)!r} exists and is not a writable file")
-    parent = path.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir() or not _can_write(parent):
-        raise ValueError(f"{flag} {str(path)!r} cannot be written: {str(parent)!r} is not writable")
 
 
 def parse_methods(text: str) -> list[str]:
@@ -204,7 +184,7 @@ def validate(args: argparse.Namespace) -> dict:
         raise ValueError(f"--out {str(png)!r} must end with .png")
     outputs = output_paths(png)
     for path in outputs.values():
-        _check_output("--out", path)
+        check_output_file("--out", path)
     video = None
     if args.video is not None:
         video = Path(args.video)
@@ -212,8 +192,8 @@ def validate(args: argparse.Namespace) -> dict:
             raise ValueError(f"--video {str(video)!r} must end with .mp4")
         if strip_path(video) in outputs.values():
             raise ValueError(f"--video {str(video)!r} collides with the --out files")
-        _check_output("--video", video)
-        _check_output("--video", strip_path(video))
+        check_output_file("--video", video)
+        check_output_file("--video", strip_path(video))
 
     policy = Path(args.policy or DEFAULT_POLICY.format(task=args.task))
     meta = _check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup)
@@ -344,9 +324,8 @@ def run_episode(args: argparse.Namespace, plan: dict) -> dict:
     rngs = jnp.tile(rng[None], (batch, 1))  # the same key: same initial state and noise
     switches = ro.mixed_batch(methods, policy_config.num_inference_steps)
     out = jax.device_get(run(params, rngs, jnp.zeros(batch, jnp.int32), switches))
-    # t = 0: the reset state. The rollout resets with the first half of the episode key
-    # (``k_reset, k_policy = split(rng)`` in `dpadapt_jax.rollout`), so this is its state.
-    start = jax.device_get(jax.jit(env.reset)(jax.random.split(rng)[0], 0))
+    # t = 0: the reset state, from the episode key's reset half as in the rollout.
+    start = jax.device_get(jax.jit(env.reset)(ro.episode_keys_split(rng)[0], 0))
 
     steps = env.max_steps
     obs = np.concatenate(

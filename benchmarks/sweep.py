@@ -27,13 +27,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import os
 import sys
 import time
 from pathlib import Path
 
 from benchmarks import report
-from benchmarks._cli import OneLineParser, fail
+from benchmarks._cli import OneLineParser, check_output_file, fail
 
 TASK_OBJECTS = {"pick_place": ("block", "banana"), "push": ("block", "banana"), "pour": ("teapot",)}
 POLICY_ROOT = Path("results") / "policies"
@@ -187,14 +186,8 @@ def _check_writable(path: Path) -> None:
         raise ValueError(f"--out {str(path)!r} is a directory: give a .csv path")
     if path.suffix != ".csv":
         raise ValueError(f"--out {str(path)!r}: expected a path ending in .csv")
-    folder = path.parent
-    while not folder.exists():
-        folder = folder.parent
-    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
-        raise ValueError(f"--out {str(path)!r} is not writable ({str(folder)!r} is not)")
     for p in (path, *report.side_paths(path)):
-        if p.exists() and not os.access(p, os.W_OK):
-            raise ValueError(f"--out: {str(p)!r} is not writable")
+        check_output_file("--out", p)
 
 
 def _check_policy(path: Path, task: str, kind: str, obs_dim: int, flag: str) -> None:
@@ -337,10 +330,15 @@ def _scene_platform(spec: Spec) -> float | None:
     return default_config(spec.task).platform_h
 
 
-def _checkpoint_label(path: Path | None) -> str:
+def checkpoint_labels(spec: Spec) -> dict[str, str]:
+    """The ``checkpoint`` column per method kind: path@step of each policy, ``expert``."""
     from dpadapt_jax import checkpoint
 
-    return f"{path.as_posix()}@{checkpoint.latest_step(path)}"
+    labels = {"oracle": "expert"}
+    for kind, path in (("diffusion", spec.checkpoint), ("bc", spec.bc_checkpoint)):
+        if path is not None:
+            labels[kind] = f"{path.as_posix()}@{checkpoint.latest_step(path)}"
+    return labels
 
 
 def cell_key(spec: Spec, cell: Cell) -> tuple[str, ...]:
@@ -357,20 +355,14 @@ def cell_key(spec: Spec, cell: Cell) -> tuple[str, ...]:
     )
 
 
-def _cell_checkpoint(spec: Spec, method: str) -> str:
-    from dpadapt_jax import methods as me
-
-    kind = me.get_method(method).kind
-    if kind == "oracle":
-        return "expert"
-    return _checkpoint_label(spec.checkpoint if kind == "diffusion" else spec.bc_checkpoint)
-
-
 def _check_existing(spec: Spec) -> None:
     rows = report.read_rows(spec.out)  # ValueError for a foreign or corrupt CSV
     if not rows:
         return
+    from dpadapt_jax import methods as me
+
     by_key = {report.row_key(r): r for r in rows}
+    labels = checkpoint_labels(spec)
     for cell in cells_of(spec):
         row = by_key.get(cell_key(spec, cell))
         if row is None:
@@ -378,7 +370,7 @@ def _check_existing(spec: Spec) -> None:
         want = {
             "episodes": str(spec.episodes),
             "seed": str(spec.seed),
-            "checkpoint": _cell_checkpoint(spec, cell.method),
+            "checkpoint": labels[me.get_method(cell.method).kind],
         }
         for field, value in want.items():
             if row[field] != value:
@@ -408,13 +400,10 @@ class _Runner:
     """The compiled programs of one sweep and how to run a batch of (cell, episode) pairs."""
 
     def __init__(self, spec: Spec):
-        import jax
-
         import envs
         from dpadapt_jax import checkpoint, sharding
         from dpadapt_jax import methods as me
         from dpadapt_jax import rollout as ro
-        from envs.tasks.rollout import make_scripted_rollout
 
         self.spec = spec
         self.mesh = sharding.batch_mesh(spec.devices) if spec.devices > 1 else None
@@ -434,9 +423,6 @@ class _Runner:
                     record_z=False,
                 )
                 self.policies[kind] = (config, sharding.replicate(params, self.mesh), run)
-        self._scripted = None
-        self._make_scripted = lambda: make_scripted_rollout(self.env)
-        self._jax = jax
 
     def kind(self, method: str) -> str:
         from dpadapt_jax import methods as me
@@ -445,14 +431,14 @@ class _Runner:
 
     def run(self, kind: str, cells: list[Cell], episodes: list[int], batch: int):
         """Outcomes [n] and QP violations [n] (nan: no QP) of the (cell, episode) pairs."""
+        import jax
         import numpy as np
 
         from dpadapt_jax import rollout as ro
         from dpadapt_jax import sharding
         from envs.tasks.base import ACTION_SIZE
-        from envs.tasks.rollout import episode_keys
+        from envs.tasks.rollout import episode_keys, make_scripted_rollout
 
-        jax = self._jax
         n = len(cells)
         pad = batch - n
         cells = cells + [cells[0]] * pad
@@ -461,13 +447,11 @@ class _Runner:
         configs = np.asarray([c.gripper for c in cells], np.int32)
         keys, configs = sharding.shard_batch((np.asarray(keys), configs), self.mesh)
         if kind == "oracle":
-            if self._scripted is None:
-                self._scripted = self._make_scripted()
             steps = self.env.max_steps
-            reset_keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)  # as the policies'
+            reset_keys = jax.vmap(lambda k: ro.episode_keys_split(k)[0])(keys)  # as the policies'
             replay = np.zeros((batch, steps, ACTION_SIZE), np.float32)
             replay, use = sharding.shard_batch((replay, np.zeros((batch,), bool)), self.mesh)
-            out = self._scripted(reset_keys, configs, replay, use)
+            out = make_scripted_rollout(self.env)(reset_keys, configs, replay, use)  # cached
             outcome = sharding.gather(out.outcome)[:n]
             return outcome, np.full(n, np.nan)
         config, params, run = self.policies[kind]
@@ -484,7 +468,9 @@ class _Runner:
         return outcome, violation
 
 
-def _row(spec: Spec, cell: Cell, outcomes, violations, wall_s: float, meta: dict) -> dict:
+def _row(
+    spec: Spec, cell: Cell, outcomes, violations, wall_s: float, meta: dict, checkpoint: str
+) -> dict:
     import numpy as np
 
     from envs.tasks import outcomes as oc
@@ -504,7 +490,7 @@ def _row(spec: Spec, cell: Cell, outcomes, violations, wall_s: float, meta: dict
         **{f: counts[f] for f in report.OUTCOME_FIELDS},
         "qp_max_violation": f"{float(finite.max()):.3e}" if finite.size else "",
         "seed": spec.seed,
-        "checkpoint": _cell_checkpoint(spec, cell.method),
+        "checkpoint": checkpoint,
         **meta,
         "wall_s": f"{wall_s:.2f}",
     }
@@ -565,6 +551,7 @@ def run_sweep(spec: Spec, log=print) -> list[dict]:
         "jax_version": jax.__version__,
         "device": _device_name(),
     }
+    labels = checkpoint_labels(spec)
     t_build = time.perf_counter()
     runner = _Runner(spec)
     log(
@@ -601,6 +588,7 @@ def run_sweep(spec: Spec, log=print) -> list[dict]:
                         np.array(violations.pop(c)),
                         walls.pop(c),
                         meta,
+                        labels[kind],
                     )
                 )
             if finished:

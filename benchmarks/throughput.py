@@ -69,7 +69,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks._cli import OneLineParser, fail
+from benchmarks._cli import OneLineParser, check_output_file, fail
 from benchmarks.projection_bench import _git_sha, _write_atomic, time_compiled
 
 PROG = "benchmarks.throughput"
@@ -158,16 +158,7 @@ def _check(name: str, value: int | None, low: int, high: int) -> None:
 def _can_write(path: Path) -> None:
     if path.is_dir():
         raise ValueError(f"--out {str(path)!r} is a directory")
-    parent = path.parent
-    while not parent.exists():
-        parent = parent.parent
-    try:
-        if not parent.is_dir():
-            raise OSError
-        with tempfile.TemporaryFile(dir=parent):
-            pass
-    except OSError:
-        raise ValueError(f"--out {str(path)!r} cannot be written under {str(parent)!r}") from None
+    check_output_file("--out", path)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -370,9 +361,10 @@ class Bench:
 
     def predict(self):
         """(single, batched) jitted ``f(params, normalizer, history, k_policy, i, switch,
-        contexts, grasped) -> chunk`` (the key of chunk i is ``fold_in(k_policy, i)``, as in
-        the compiled loop); batched maps history, k_policy, contexts and grasped over [B]
-        with the switch unbatched (``lax.cond`` skips the QP where the switch is off)."""
+        contexts, grasped, command_dz) -> chunk`` (the key of chunk i is ``fold_in(k_policy,
+        i)`` and ``command_dz`` the controller's target z minus the measured flange z, as in
+        the compiled loop); batched maps history, k_policy, contexts, grasped and command_dz
+        over [B] with the switch unbatched (``lax.cond`` skips the QP where it is off)."""
         if self._predict is None:
             import jax
 
@@ -382,7 +374,7 @@ class Bench:
             config = self.policy()[0]
             layout = me.obs_layout(ALL_TASKS[self.plan.task][1].has_cup)
 
-            def one(params, normalizer, history, k_policy, i, switch, context, grasped):
+            def one(params, normalizer, history, k_policy, i, switch, context, grasped, dz):
                 chunk, _ = me.constrained_predict(
                     config,
                     params,
@@ -390,12 +382,12 @@ class Bench:
                     history,
                     jax.random.fold_in(k_policy, i),
                     switch,
-                    context.replace(grasped=grasped),
+                    context.replace(grasped=grasped, command_dz=dz),
                     layout=layout,
                 )
                 return chunk
 
-            axes = (None, None, 0, 0, None, None, 0, 0)
+            axes = (None, None, 0, 0, None, None, 0, 0, 0)
             self._predict = (jax.jit(one), jax.jit(jax.vmap(one, in_axes=axes)))
         return self._predict
 
@@ -416,10 +408,11 @@ class Bench:
         import jax
         import numpy as np
 
+        from dpadapt_jax.rollout import episode_keys_split
         from envs.tasks.rollout import episode_keys
 
         def one(rng):
-            k_reset, k_policy = jax.random.split(rng)
+            k_reset, k_policy = episode_keys_split(rng)
             pos, yaw = env.sample_object(k_reset)
             return pos, yaw, k_policy
 
@@ -574,11 +567,12 @@ def part_loop(bench: Bench, record: dict) -> None:
         history = jnp.asarray(_start_histories(bench, batch))
         keys = jax.random.split(jax.random.PRNGKey(plan.seed + 1), batch)
         contexts = bench.contexts(np.asarray(configs))
-        grasped = jnp.zeros((batch,), jnp.float32)
+        zeros = jnp.zeros((batch,), jnp.float32)  # not grasped; at rest (target = flange)
         per_chunk = {}
         compile_s = None
         for name in ("dp", METHOD):
-            args = (params, normalizer, history, keys, 0, bench.switch(name), contexts, grasped)
+            switch = bench.switch(name)
+            args = (params, normalizer, history, keys, 0, switch, contexts, zeros, zeros)
             t, _ = _timing(batched, args, plan.repeats)
             compile_s = t["compile_s"] if compile_s is None else compile_s
             per_chunk[name] = t["steady_s"]
@@ -625,6 +619,7 @@ def part_sequential(bench: Bench, record: dict) -> None:
     from benchmarks import _cpu_reference as ref
     from dpadapt_jax.rollout import object_width
     from envs.tasks import outcomes as oc
+    from envs.tasks.base import OBS_FLANGE_Z
 
     plan = bench.plan
     env = bench.env_g0
@@ -665,6 +660,7 @@ def part_sequential(bench: Bench, record: dict) -> None:
                     switch,
                     context,
                     jnp.float32(grasped),
+                    jnp.float32(target.pos[0, 2] - obs[OBS_FLANGE_Z]),
                 )
                 actions = np.asarray(chunk)[to - 1 : to - 1 + ta]
                 t_policy += time.perf_counter() - tp
@@ -679,7 +675,8 @@ def part_sequential(bench: Bench, record: dict) -> None:
     # Compile the single-observation policy before timing.
     tc = time.perf_counter()
     hist0 = jnp.zeros((to, config.obs_dim), jnp.float32)
-    np.asarray(single(params, normalizer, hist0, keys[0], 0, switch, context, jnp.float32(0)))
+    zero = jnp.float32(0)
+    np.asarray(single(params, normalizer, hist0, keys[0], 0, switch, context, zero, zero))
     compile_s = time.perf_counter() - tc
     runs = [episode(e) for e in range(plan.sequential_episodes)]
     wall = sum(r["wall_s"] for r in runs)
@@ -713,6 +710,7 @@ def part_threaded(bench: Bench, record: dict) -> None:
     from benchmarks import _cpu_reference as ref
     from dpadapt_jax.rollout import object_width
     from envs.tasks import outcomes as oc
+    from envs.tasks.base import OBS_FLANGE_Z
 
     plan = bench.plan
     env = bench.env6
@@ -738,7 +736,7 @@ def part_threaded(bench: Bench, record: dict) -> None:
     tc = time.perf_counter()
     hist0 = jnp.zeros((batch, to, config.obs_dim), jnp.float32)
     zeros = jnp.zeros((batch,), jnp.float32)
-    np.asarray(batched(params, normalizer, hist0, keys, 0, switch, contexts, zeros))
+    np.asarray(batched(params, normalizer, hist0, keys, 0, switch, contexts, zeros, zeros))
     compile_s = time.perf_counter() - tc
 
     datas = [mujoco.MjData(models[0]) for _ in range(nthread)]
@@ -783,6 +781,7 @@ def part_threaded(bench: Bench, record: dict) -> None:
                     switch,
                     contexts,
                     jnp.asarray(grasped, jnp.float32),
+                    jnp.asarray(target.pos[:, 2] - obs[:, OBS_FLANGE_Z], jnp.float32),
                 )
                 actions = np.asarray(chunk)[:, to - 1 : to - 1 + ta].astype(np.float64)
                 t_policy += time.perf_counter() - tp

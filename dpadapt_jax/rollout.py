@@ -77,6 +77,16 @@ class PolicyRollout:
 _MAXED = ("qp_max_violation", "final_violation", "final_safety_violation", "final_penalty")
 
 
+def episode_keys_split(rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(reset key, policy key) of an episode key: how every policy episode uses its key.
+
+    Scripted episodes that should start where the policies' do (the oracle row, figures,
+    the CPU references) reset with the first half.
+    """
+    k_reset, k_policy = jax.random.split(rng)
+    return k_reset, k_policy
+
+
 def accumulate_stats(total: me.InferenceStats, new: me.InferenceStats, on) -> me.InferenceStats:
     """``total`` plus one chunk's ``new`` stats where ``on``: counts add, the rest max."""
     out = {}
@@ -231,7 +241,7 @@ def _program(env, config, n_chunks, layout, settings, record_z, record_full):
     count = [0]
 
     def episode(params, normalizer, width, rng, config_index, switch, context):
-        k_reset, k_policy = jax.random.split(rng)
+        k_reset, k_policy = episode_keys_split(rng)
         state = env.reset(k_reset, config_index)
         history = jnp.repeat(state.obs[None], to, axis=0)
 

@@ -50,3 +50,18 @@ def check_output_file(flag: str, path: Path) -> None:
     parent = nearest_existing(path.parent)
     if not parent.is_dir() or not can_write_dir(parent):
         raise ValueError(f"{flag} {str(path)!r} cannot be written: {str(parent)!r} is not writable")
+
+
+def check_scene(task: str, robot: str, gripper: str) -> None:
+    """ValueError naming --task, --robot or --gripper when it is unknown or they don't pair."""
+    from envs import GRIPPERS, ROBOTS
+    from envs.scene import check_pairing
+    from envs.tasks import ALL_TASKS
+
+    if task not in ALL_TASKS:
+        raise ValueError(f"unknown --task {task!r}; known: {', '.join(sorted(ALL_TASKS))}")
+    if robot not in ROBOTS:
+        raise ValueError(f"unknown --robot {robot!r}; known: {', '.join(sorted(ROBOTS))}")
+    if gripper not in GRIPPERS:
+        raise ValueError(f"unknown --gripper {gripper!r}; known: {', '.join(sorted(GRIPPERS))}")
+    check_pairing(ROBOTS[robot], GRIPPERS[gripper])

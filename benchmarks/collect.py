@@ -20,7 +20,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from benchmarks._cli import OneLineParser, can_write_dir, nearest_existing
+from benchmarks._cli import OneLineParser, can_write_dir, check_scene, nearest_existing
 from benchmarks._cli import fail as _fail
 
 EXIT_NO_DATA = 1
@@ -82,19 +82,9 @@ def _writable_target(out: Path) -> None:
 
 def validate(args: argparse.Namespace):
     """Checks every argument without compiling anything; returns the task config."""
-    from envs import GRIPPERS, ROBOTS
-    from envs.scene import check_pairing
-    from envs.tasks import ALL_TASKS, make_config
+    from envs.tasks import make_config
 
-    if args.task not in ALL_TASKS:
-        raise ValueError(f"unknown --task {args.task!r}; known: {', '.join(sorted(ALL_TASKS))}")
-    if args.robot not in ROBOTS:
-        raise ValueError(f"unknown --robot {args.robot!r}; known: {', '.join(sorted(ROBOTS))}")
-    if args.gripper not in GRIPPERS:
-        raise ValueError(
-            f"unknown --gripper {args.gripper!r}; known: {', '.join(sorted(GRIPPERS))}"
-        )
-    check_pairing(ROBOTS[args.robot], GRIPPERS[args.gripper])
+    check_scene(args.task, args.robot, args.gripper)
     if args.episodes < 1:
         raise ValueError(f"--episodes={args.episodes} is out of range: allowed >= 1")
     if args.batch_size is not None and args.batch_size < 1:

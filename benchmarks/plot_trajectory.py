@@ -67,7 +67,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks._cli import OneLineParser, check_output_file
+from benchmarks._cli import OneLineParser, check_output_file, check_scene
 from benchmarks._cli import fail as _fail
 
 PROG = "benchmarks.plot_trajectory"
@@ -152,19 +152,9 @@ def strip_path(video: Path) -> Path:
 
 def validate(args: argparse.Namespace) -> dict:
     """Checks every argument without compiling or writing anything; returns the plan."""
-    from envs import GRIPPERS, ROBOTS
-    from envs.scene import check_pairing
     from envs.tasks import ALL_TASKS, make_config
 
-    if args.task not in ALL_TASKS:
-        raise ValueError(f"unknown --task {args.task!r}; known: {', '.join(sorted(ALL_TASKS))}")
-    if args.robot not in ROBOTS:
-        raise ValueError(f"unknown --robot {args.robot!r}; known: {', '.join(sorted(ROBOTS))}")
-    if args.gripper not in GRIPPERS:
-        raise ValueError(
-            f"unknown --gripper {args.gripper!r}; known: {', '.join(sorted(GRIPPERS))}"
-        )
-    check_pairing(ROBOTS[args.robot], GRIPPERS[args.gripper])
+    check_scene(args.task, args.robot, args.gripper)
     methods = parse_methods(args.methods)
     if args.episode < 0:
         raise ValueError(f"--episode={args.episode} is out of range: allowed >= 0")

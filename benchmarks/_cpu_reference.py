@@ -211,6 +211,25 @@ def control(
     return ctrl, Target(target_pos, target_rot)
 
 
+def _flange_ik(s: Scene, d: mujoco.MjData, goal: Target, iterations: int = 40) -> None:
+    """`envs.tasks.base.solve_flange_ik`: kinematic DLS steps of the controller to ``goal``."""
+    ids = s.ids
+    for _ in range(iterations):
+        kinematics(s, d)
+        ctrl, _ = control([s], arm_state([s], [d]), goal, np.zeros((1, 6)), np.zeros(1))
+        d.qpos[ids.arm_qpos] = ctrl[0, ids.arm_act]
+
+
+def _tcp_start(s: Scene, d: mujoco.MjData) -> None:
+    """`envs.tasks.base.Task.setup` with ``start_pose="tcp"``: the TCP at `REFERENCE_TCP`."""
+    from envs.tasks.base import REFERENCE_TCP
+
+    rot = d.site_xmat[s.ids.tcp_site].reshape(3, 3).copy()
+    flange = np.asarray(REFERENCE_TCP) - rot[:, 2] * s.gripper.tcp_offset
+    _flange_ik(s, d, Target(flange[None], rot[None]))
+    d.ctrl[s.ids.arm_act] = d.qpos[s.ids.arm_qpos]
+
+
 def _push_setup(s: Scene, d: mujoco.MjData, object_pos: np.ndarray, object_yaw: float):
     """`envs.tasks.push.Push.setup`: flange over the object by kinematic DLS, jaws closed."""
     from envs.tasks import experts
@@ -228,10 +247,7 @@ def _push_setup(s: Scene, d: mujoco.MjData, object_pos: np.ndarray, object_yaw: 
         np.array([[object_pos[0], object_pos[1], tcp_z + g.tcp_offset]]), (rz @ home_rot)[None]
     )
     ids = s.ids
-    for _ in range(40):
-        kinematics(s, d)
-        ctrl, _ = control([s], arm_state([s], [d]), goal, np.zeros((1, 6)), np.zeros(1))
-        d.qpos[ids.arm_qpos] = ctrl[0, ids.arm_act]
+    _flange_ik(s, d, goal)
     d.qpos[ids.finger_qpos] = (width - SQUEEZE) / 2
     d.ctrl[ids.arm_act] = d.qpos[ids.arm_qpos]
     d.ctrl[ids.width_act] = 0.0
@@ -251,6 +267,8 @@ def reset(s: Scene, d: mujoco.MjData, object_pos, object_yaw: float) -> Target:
     kinematics(s, d)
     if s.task.name == "push":
         _push_setup(s, d, np.asarray(object_pos), float(object_yaw))
+    elif getattr(s.task.config, "start_pose", "joint") == "tcp":
+        _tcp_start(s, d)
     mujoco.mj_forward(m, d)
     return Target(
         d.site_xpos[ids.flange_site].copy()[None], d.site_xmat[ids.tcp_site].reshape(1, 3, 3)

@@ -24,6 +24,11 @@ EXPERIMENTS = {  # name -> (sweep arguments, trajectory figure arguments or None
         f"--grippers G0,G1,G2,G3,G4,G5 --methods {ALL}",
         None,
     ),
+    "case1_joint": (  # case 1 from the robot's home joints (the TCP start moves with d)
+        "--task pick_place --robot franka --object block --platform-h 0.09 --start-pose joint "
+        f"--grippers G0,G1,G2,G3,G4,G5 --methods {ALL}",
+        None,
+    ),
     "case2": (
         "--task pick_place --robot franka --object banana --platform-h 0.09 "
         f"--grippers G0,G1,G2,G3,G4,G5 --methods {ALL}",

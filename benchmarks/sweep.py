@@ -17,8 +17,9 @@ depend on which other cells share its batch. Batches have a fixed size per progr
 resumed sweep computes exactly what an uninterrupted one does.
 
 After every batch the CSV (schema: `benchmarks.report`), the Markdown table and the PNG are
-rewritten atomically. Rerunning with the same ``--out`` skips the finished cells; a cell of
-the same key with other settings (episodes, seed, policy) is an error. Everything is checked
+rewritten atomically, and the task config beside them (``.json``: start pose, episode length
+and the rest). Rerunning with the same ``--out`` skips the finished cells; a cell of the same
+key with other settings (episodes, seed, policy, task config) is an error. Everything is checked
 before anything is compiled or written: bad input prints one line and exits with code 2.
 """
 
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import sys
 import time
@@ -42,6 +44,7 @@ DEFAULTS = dict(  # the no-argument sweep: <= 5 minutes on 2 CPU cores
     robot="franka",
     object=None,
     platform_h=None,
+    start_pose=None,
     grippers="G0,G1,G4",
     grid=None,
     methods="dp,dp_ap,oracle",
@@ -71,6 +74,7 @@ class Spec:
     robot: str
     object: str
     platform_h: float | None
+    start_pose: str | None  # pick_place and pour; None: the task's default
     grippers: tuple  # GripperSpec
     methods: tuple[str, ...]
     episodes: int
@@ -89,9 +93,23 @@ class Spec:
             opts["object"] = self.object
         if self.platform_h is not None:
             opts["platform_h"] = self.platform_h
+        if self.start_pose is not None:
+            opts["start_pose"] = self.start_pose
         if self.max_steps is not None:
             opts["max_steps"] = self.max_steps
         return opts
+
+    def settings(self) -> dict:
+        """The full task config the cells are run with (kept beside the CSV: `settings_path`)."""
+        from envs.tasks import make_config
+
+        config = dataclasses.asdict(make_config(self.task, **self.options()))
+        return {"task": self.task, "robot": self.robot, "task_config": config}
+
+
+def settings_path(csv_path: Path) -> Path:
+    """The JSON beside a sweep CSV recording its task config (checked when resuming)."""
+    return Path(csv_path).with_suffix(".json")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -110,6 +128,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", help=f"one of {', '.join(ROBOTS)} (default franka)")
     p.add_argument("--object", help="pick_place/push: block or banana; pour: teapot")
     p.add_argument("--platform-h", type=float, help="platform height (m), pick_place and pour")
+    p.add_argument(
+        "--start-pose",
+        help="pick_place and pour: tcp (every TCP starts at G0's start; default) or joint "
+        "(the robot's home joints)",
+    )
     p.add_argument("--grippers", help=f"comma list of catalogue ids ({', '.join(GRIPPERS)})")
     p.add_argument(
         "--grid",
@@ -236,6 +259,15 @@ def build_spec(args: argparse.Namespace) -> Spec:
         raise ValueError(f"--object {obj!r} is not one of {v['task']}'s: {', '.join(objects)}")
     if v["platform_h"] is not None and v["task"] == "push":
         raise ValueError("--platform-h: push has no platform (pick_place and pour do)")
+    if v["start_pose"] is not None:
+        from envs.tasks.base import START_POSES
+
+        if v["task"] == "push":
+            raise ValueError("--start-pose: push starts with the object in the jaws")
+        if v["start_pose"] not in START_POSES:
+            raise ValueError(
+                f"--start-pose {v['start_pose']!r} is unknown; known: {', '.join(START_POSES)}"
+            )
 
     grippers = []
     for name in _split(v["grippers"] or ""):
@@ -275,6 +307,8 @@ def build_spec(args: argparse.Namespace) -> Spec:
     overrides = {} if v["task"] == "pour" else {"object": obj}
     if v["platform_h"] is not None:
         overrides["platform_h"] = v["platform_h"]
+    if v["start_pose"] is not None:
+        overrides["start_pose"] = v["start_pose"]
     if v["max_steps"] is not None:
         overrides["max_steps"] = v["max_steps"]
     make_config(v["task"], **overrides)  # validates platform_h and the rest
@@ -304,6 +338,7 @@ def build_spec(args: argparse.Namespace) -> Spec:
         robot=v["robot"],
         object=obj,
         platform_h=v["platform_h"] if v["task"] != "push" else None,
+        start_pose=v["start_pose"],
         grippers=tuple(grippers),
         methods=tuple(methods),
         episodes=v["episodes"],
@@ -359,6 +394,21 @@ def _check_existing(spec: Spec) -> None:
     rows = report.read_rows(spec.out)  # ValueError for a foreign or corrupt CSV
     if not rows:
         return
+    path = settings_path(spec.out)
+    if path.exists():
+        try:
+            held = json.loads(path.read_text())["task_config"]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise ValueError(
+                f"{path} is not a sweep settings file ({err}): use another --out"
+            ) from err
+        want = json.loads(json.dumps(spec.settings()["task_config"]))
+        for field in sorted(set(held) | set(want)):
+            if held.get(field) != want.get(field):
+                raise ValueError(
+                    f"--out {str(spec.out)!r} holds cells run with {field}="
+                    f"{held.get(field)!r}, not {want.get(field)!r}: use another --out"
+                )
     from dpadapt_jax import methods as me
 
     by_key = {report.row_key(r): r for r in rows}
@@ -552,6 +602,7 @@ def run_sweep(spec: Spec, log=print) -> list[dict]:
         "device": _device_name(),
     }
     labels = checkpoint_labels(spec)
+    report.write_atomic(settings_path(spec.out), json.dumps(spec.settings(), indent=1) + "\n")
     t_build = time.perf_counter()
     runner = _Runner(spec)
     log(

@@ -6,6 +6,7 @@ battery (exit 2, one line, no files).
 """
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import report
+from benchmarks import report, sweep
 from benchmarks.sweep import main, parse_grid
 
 REPO = Path(__file__).resolve().parents[1]
@@ -96,6 +97,14 @@ def test_other_settings_on_an_existing_output_are_refused(smoke, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "with seed='0', not '1'" in err
     assert smoke.read_bytes() == before
+    # The task config beside the CSV: another start pose (or episode length) is refused.
+    settings = json.loads(sweep.settings_path(smoke).read_text())
+    assert settings["task_config"]["start_pose"] == "tcp"
+    assert settings["task_config"]["max_steps"] == 16
+    assert run_main(["--config", "smoke", "--out", smoke, "--start-pose", "joint"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "start_pose='tcp', not 'joint'" in err
+    assert smoke.read_bytes() == before
 
 
 BAD_INPUT = {
@@ -118,6 +127,8 @@ BAD_INPUT = {
     "unwritable output": (["--out", "{file}/out.csv"], "is not writable"),
     "not a csv": (["--out", "{tmp}/out.txt"], "ending in .csv"),
     "platform on push": (["--task", "push", "--platform-h", "0.1"], "push has no platform"),
+    "unknown start pose": (["--start-pose", "home"], "--start-pose 'home' is unknown; known: tcp"),
+    "start pose on push": (["--task", "push", "--start-pose", "tcp"], "push starts with the"),
     "unknown config": (["--config", "huge"], "unknown --config 'huge'"),
 }
 

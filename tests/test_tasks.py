@@ -1,9 +1,10 @@
 """pick_place in MJX: observations, the G0 expert, outcome rules, and why the shift matters.
 
-One compiled program serves the whole module: a Franka pick_place scene batched over the
-grippers (G0, G1, G4), running B = 6 episodes of 100 control steps, each episode either
-with the expert on its own gripper or replaying a given action sequence open loop (a
-traced switch). Constructed action sequences force each outcome.
+One compiled program serves most of the module: a Franka pick_place scene batched over the
+grippers (G0, G1, G4), started from the robot's home joints (``start_pose="joint"``: the
+shift below is a property of that start), running B = 6 episodes of 100 control steps,
+each episode either with the expert on its own gripper or replaying a given action sequence
+open loop (a traced switch). Constructed action sequences force each outcome.
 """
 
 import math
@@ -23,6 +24,7 @@ from envs.tasks.base import (
     OBS_SIZE,
     OBS_TARGET,
     OBS_WIDTH,
+    REFERENCE_TCP,
 )
 from envs.tasks.rollout import episode_keys, make_scripted_rollout
 
@@ -34,7 +36,7 @@ SHIFT_FAILURE_RATE = 0.9  # the issue's bound for the naive replay on G1 and G4
 
 @pytest.fixture(scope="module")
 def env():
-    return envs.load("pick_place", robot="franka", gripper=GRIPPERS)
+    return envs.load("pick_place", robot="franka", gripper=GRIPPERS, start_pose="joint")
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +99,32 @@ def test_shift_matters_naive_replay_fails_on_g1_and_g4(env, run, expert):
     assert g4 == ["missed_grasp"] * 3, g4
     force = np.asarray(out.final.metrics.max_surface_force)
     assert np.all(force[:3] > env.config.collision_force)
+
+
+def test_tcp_start_puts_every_tcp_where_g0s_starts():
+    """The default start (``tcp``): an IK reset puts G1's and G4's TCP at G0's home TCP
+    (`REFERENCE_TCP`) with G0's tool rotation; the flange moves by the offset difference."""
+    import jax
+
+    tcp_env = envs.load("pick_place", robot="franka", gripper=GRIPPERS)
+    assert tcp_env.config.start_pose == "tcp"
+    reset = jax.jit(jax.vmap(tcp_env.reset))
+    s = reset(episode_keys(0, 0, 3), jnp.arange(3, dtype=jnp.int32))
+    tcp = np.asarray(s.data.site_xpos[:, tcp_env.ids.tcp_site])
+    np.testing.assert_allclose(tcp, [REFERENCE_TCP] * 3, atol=2e-4)
+    d = np.array([envs.GRIPPERS[g].tcp_offset for g in GRIPPERS])
+    obs = np.asarray(s.obs)
+    np.testing.assert_allclose(obs[:, OBS_FLANGE_Z], REFERENCE_TCP[2] + d, atol=2e-4)
+    np.testing.assert_allclose(obs[:, OBS_FLANGE_ROT], [[1, 0, 0, 0, -1, 0]] * 3, atol=1e-3)
+    # The controller holds that pose: its target and the arm's servo targets are the IK's.
+    np.testing.assert_allclose(np.asarray(s.ctrl.pos)[:, 2], REFERENCE_TCP[2] + d, atol=2e-4)
+    arm = np.asarray(tcp_env.ids.arm_qpos)
+    act = np.asarray(tcp_env.ids.arm_act)
+    np.testing.assert_allclose(
+        np.asarray(s.data.ctrl)[:, act], np.asarray(s.data.qpos)[:, arm], atol=1e-6
+    )
+    with pytest.raises(ValueError, match="start_pose='home' is unknown: allowed tcp, joint"):
+        envs.load("pick_place", start_pose="home")
 
 
 def _line(start, target, steps, total, width):

@@ -142,6 +142,36 @@ def check_int(name: str, value: Any, low: int, high: int) -> None:
         raise ValueError(f"{name}={value!r} is out of range: allowed integers [{low}, {high}]")
 
 
+START_POSES = ("tcp", "joint")
+"""How an episode places the arm (pick_place and pour; push starts on the object):
+
+- ``tcp``: the TCP starts where the base configuration's (Franka + G0 at its home joints)
+  does, `REFERENCE_TCP`, with the robot's home tool rotation (an IK reset): every gripper
+  and robot faces the same task situation, and only the flange reading differs;
+- ``joint``: the robot's home joints, whatever the gripper: a longer gripper starts with its
+  TCP lower (G1: 11 cm), a state the base configuration's demonstrations never visit.
+"""
+
+
+def check_start_pose(value: Any) -> None:
+    if value not in START_POSES:
+        raise ValueError(f"start_pose={value!r} is unknown: allowed {', '.join(START_POSES)}")
+
+
+def _reference_tcp() -> np.ndarray:
+    """World TCP position of Franka + G0 at its home joints (the demonstrations' start)."""
+    from envs.grippers import BASE_GRIPPER
+    from envs.robots import dh_flange_pose
+
+    robot = get_robot("franka")
+    pose = dh_flange_pose(robot, robot.home)
+    flange = pose[:3, 3] + np.asarray(robot.base_pos)
+    return flange + pose[:3, 2] * get_gripper(BASE_GRIPPER).tcp_offset
+
+
+REFERENCE_TCP = tuple(float(v) for v in _reference_tcp())
+
+
 # ---------------------------------------------------------------------------------------
 # State
 
@@ -388,8 +418,17 @@ class Task:
         raise NotImplementedError
 
     def setup(self, m: mjx.Model, d: mjx.Data, geometry: GripperGeometry, start: Start) -> mjx.Data:
-        """Task-specific initial state (e.g. push closes the jaws on the object)."""
-        return d
+        """Task-specific initial state (push overrides it: jaws closed on the object).
+
+        The default places the arm for the config's ``start_pose`` (`START_POSES`).
+        """
+        if getattr(self.config, "start_pose", "joint") == "joint":
+            return d
+        approach = start.flange_rot[:, 2]  # the tool z axis at home (points down)
+        flange = jnp.asarray(REFERENCE_TCP, dtype=jnp.float32) - approach * geometry.tcp_offset
+        d = solve_flange_ik(m, d, self.idx, flange, start.flange_rot)
+        ids = self.ids
+        return d.replace(ctrl=d.ctrl.at[ids.arm_act].set(d.qpos[ids.arm_qpos]))
 
     def events(
         self, state: State, sig: Signals

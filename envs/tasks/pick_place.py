@@ -27,7 +27,7 @@ from envs import props
 from envs.scene import SceneOptions
 from envs.tasks import experts
 from envs.tasks import outcomes as oc
-from envs.tasks.base import Signals, State, Task, as_tuple, check_int, check_range
+from envs.tasks.base import Signals, State, Task, as_tuple, check_int, check_range, check_start_pose
 
 PLACE_Z_TOL = 0.01  # m, origin height band of "resting on the surface"
 
@@ -51,6 +51,8 @@ class PickPlaceConfig:
       yaw_noise: half-range of the uniform object yaw (rad).
       max_steps: episode length limit in control steps (10 Hz).
       collision_force: gripper-vs-table/platform force that counts as a collision (N).
+      start_pose: "tcp" (the TCP starts where G0's does) or "joint" (the robot's home
+        joints); see `envs.tasks.base.START_POSES`.
     """
 
     object: str = "block"
@@ -61,6 +63,7 @@ class PickPlaceConfig:
     yaw_noise: float = math.radians(30.0)
     max_steps: int = 100
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
+    start_pose: str = "tcp"
 
     def __post_init__(self):
         as_tuple(self, "object_xy", "platform_xy")
@@ -69,6 +72,7 @@ class PickPlaceConfig:
         check_range("yaw_noise", self.yaw_noise, 0.0, math.pi / 2)
         check_int("max_steps", self.max_steps, 1, 10_000)
         check_range("collision_force", self.collision_force, 0.1, 1000.0)
+        check_start_pose(self.start_pose)
 
     def scene_options(self) -> dict:
         return {

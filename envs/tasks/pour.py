@@ -30,7 +30,16 @@ from envs import props
 from envs.scene import SceneOptions
 from envs.tasks import experts
 from envs.tasks import outcomes as oc
-from envs.tasks.base import Signals, State, Task, as_tuple, check_int, check_range, tilt_angle
+from envs.tasks.base import (
+    Signals,
+    State,
+    Task,
+    as_tuple,
+    check_int,
+    check_range,
+    check_start_pose,
+    tilt_angle,
+)
 
 TEAPOT_REST = 0.04  # m, origin above the surface (half the pot's height)
 POST_WIDTH = 0.024  # m, grip post across the jaws
@@ -59,6 +68,8 @@ class PourConfig:
       pour_angle: tilt (rad) past which the teapot pours (or spills).
       max_steps: episode length limit (control steps, 10 Hz).
       collision_force: gripper-vs-table/platform force that counts as a collision (N).
+      start_pose: "tcp" (the TCP starts where G0's does) or "joint" (the robot's home
+        joints); see `envs.tasks.base.START_POSES`.
     """
 
     platform_h: float = 0.09
@@ -69,6 +80,7 @@ class PourConfig:
     pour_angle: float = math.radians(45.0)
     max_steps: int = 140
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
+    start_pose: str = "tcp"
 
     def __post_init__(self):
         as_tuple(self, "object_xy", "cup_xy")
@@ -78,6 +90,7 @@ class PourConfig:
         check_range("pour_angle", self.pour_angle, math.radians(20.0), math.radians(75.0))
         check_int("max_steps", self.max_steps, 1, 10_000)
         check_range("collision_force", self.collision_force, 0.1, 1000.0)
+        check_start_pose(self.start_pose)
 
     def scene_options(self) -> dict:
         return {

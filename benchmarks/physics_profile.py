@@ -1,0 +1,160 @@
+"""Where the physics time goes: bare ``mjx.step`` of a task scene under model variants.
+
+    python -m benchmarks.physics_profile --task pick_place --batch 4096,16384 \\
+        --variants base,pyramidal,iter3,no_pad_surface,object_only --out results/perf/X.json
+
+Each variant edits the scene's MJCF (Franka + G0) and nothing else:
+
+- ``base``: the benchmark's scene as shipped;
+- ``pyramidal``: the pyramidal friction cone instead of the elliptic one;
+- ``iter3``: 3 solver / 4 line-search iterations instead of 5 / 8;
+- ``no_pad_surface``: no pad-vs-table/platform contact pairs (what those contacts cost);
+- ``object_only``: only the object's contacts with the surfaces (no gripper contacts:
+  near the floor of the rest of the step; MJX 3.17's solver does not trace with none).
+
+A variant runs ``steps`` physics steps of ``B`` copies of the home keyframe (the object at
+rest on the table) in one compiled ``lax.scan`` of a vmapped ``mjx.step``, the model closed
+over. Compile and steady-state time are separate (``block_until_ready``; best of
+``--repeats``). The JSON records per row the allocated contacts (``ncon``), the constraint
+rows (``nefc``) and physics steps/s, and is rewritten after every row.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+from benchmarks import report
+from benchmarks._cli import OneLineParser, check_output_file, fail
+
+VARIANTS = ("base", "pyramidal", "iter3", "no_pad_surface", "object_only")
+
+
+def variant_mjcf(xml: str, variant: str) -> str:
+    """The scene text with one variant applied (see the module docstring)."""
+    if variant == "base":
+        return xml
+    if variant == "pyramidal":
+        out = xml.replace('cone="elliptic"', 'cone="pyramidal"')
+    elif variant == "iter3":
+        out = xml.replace('iterations="5" ls_iterations="8"', 'iterations="3" ls_iterations="4"')
+    elif variant == "no_pad_surface":
+        out = re.sub(r'<pair geom1="pad_\w+" geom2="(table|platform)"[^>]*/>', "", xml)
+    elif variant == "object_only":
+        out = re.sub(r'<pair geom1="(pad_\w+|palm)"[^>]*/>', "", xml)
+    else:
+        raise ValueError(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
+    if out == xml:
+        raise ValueError(f"variant {variant!r} changed nothing in the scene")
+    return out
+
+
+def measure(task: str, variant: str, batch: int, steps: int, repeats: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+    from mujoco import mjx
+
+    from envs.scene import scene_mjcf
+
+    mj = mujoco.MjModel.from_xml_string(variant_mjcf(scene_mjcf("franka", "G0", task), variant))
+    data = mujoco.MjData(mj)
+    mujoco.mj_resetDataKeyframe(mj, data, 0)
+    mujoco.mj_forward(mj, data)
+    m = mjx.put_model(mj)
+    d0 = mjx.put_data(mj, data)
+    impl = getattr(d0, "_impl", d0)
+    ncon = int(impl.contact.dist.shape[0])
+    nefc = int(impl.efc_J.shape[0])
+
+    def rollout(d):
+        def body(d, _):
+            return jax.vmap(mjx.step, in_axes=(None, 0))(m, d), None
+
+        d, _ = jax.lax.scan(body, d, None, length=steps)
+        return d.qpos
+
+    ds = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), d0)
+    t0 = time.perf_counter()
+    compiled = jax.jit(rollout).lower(ds).compile()
+    compile_s = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        qpos = compiled(ds)
+        qpos.block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    return {
+        "task": task,
+        "variant": variant,
+        "batch": batch,
+        "steps": steps,
+        "ncon": ncon,
+        "nefc": nefc,
+        "compile_s": round(compile_s, 2),
+        "run_s": round(best, 4),
+        "physics_steps_per_s": round(batch * steps / best, 1),
+        "finite": bool(jnp.all(jnp.isfinite(qpos))),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    from envs import TASKS
+
+    p = OneLineParser(prog="benchmarks.physics_profile", description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="pick_place", help=f"one of {', '.join(TASKS)}")
+    p.add_argument("--batch", default="4096,16384", help="comma list of batch sizes")
+    p.add_argument("--variants", default=",".join(VARIANTS), help=", ".join(VARIANTS))
+    p.add_argument("--steps", type=int, default=100, help="physics steps per timed call")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", required=True, help="JSON to write (rewritten after every row)")
+    args = p.parse_args(argv)
+    if args.task not in TASKS:
+        fail(f"benchmarks.physics_profile: error: unknown --task {args.task!r}; known: {TASKS}")
+    try:
+        batches = [int(b) for b in args.batch.split(",") if b]
+    except ValueError:
+        batches = []
+    if not batches or not all(1 <= b <= 1_000_000 for b in batches):
+        fail(f"benchmarks.physics_profile: error: --batch {args.batch!r}: integers in [1, 1e6]")
+    variants = [v for v in args.variants.split(",") if v]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad or not variants:
+        fail(
+            f"benchmarks.physics_profile: error: unknown --variants {bad or variants}; "
+            f"known: {', '.join(VARIANTS)}"
+        )
+    for name, value, low, high in (
+        ("steps", args.steps, 1, 100_000),
+        ("repeats", args.repeats, 1, 100),
+    ):
+        if not low <= value <= high:
+            fail(f"benchmarks.physics_profile: error: --{name}={value}: allowed [{low}, {high}]")
+    out = Path(args.out)
+    try:
+        check_output_file("--out", out)
+    except ValueError as err:
+        fail(f"benchmarks.physics_profile: error: {err}")
+
+    import jax
+
+    record = {
+        "device": jax.devices()[0].device_kind,
+        "backend": jax.default_backend(),
+        "jax_version": jax.__version__,
+        "rows": [],
+    }
+    for variant in variants:
+        for batch in batches:
+            row = measure(args.task, variant, batch, args.steps, args.repeats)
+            record["rows"].append(row)
+            report.write_atomic(out, json.dumps(record, indent=1) + "\n")
+            print(json.dumps(row), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -24,12 +24,13 @@ import time
 
 
 def _git_sha() -> str | None:
+    """HEAD's sha; outside a git checkout (a copied tree) ``$DPADAPT_GIT_SHA`` if set."""
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, timeout=10
         )
     except (OSError, subprocess.SubprocessError):
-        return None
+        return os.environ.get("DPADAPT_GIT_SHA") or None
     return out.stdout.strip() or None
 
 

@@ -160,3 +160,29 @@ def test_reference_matches_mjx(record):
             np.testing.assert_allclose(obs, obs_mjx[b, t], atol=1e-3 if t else 1e-5)
             target = ref.step(scene, d, target, actions[b, t], arm)
         np.testing.assert_allclose(d.qpos, qpos_mjx[b], atol=1e-3)
+
+
+def test_physics_profile_variants_change_what_they_say(tmp_path, capsys):
+    """Each variant of `benchmarks.physics_profile` edits the scene as named (C MuJoCo
+    compiles every one; the pair counts and options show the edit); bad input exits 2."""
+    from benchmarks import physics_profile as pp
+    from envs.scene import scene_mjcf
+
+    xml = scene_mjcf("franka", "G0", "pick_place")
+    base = mujoco.MjModel.from_xml_string(xml)
+    models = {v: mujoco.MjModel.from_xml_string(pp.variant_mjcf(xml, v)) for v in pp.VARIANTS}
+    assert models["base"].npair == base.npair == 11
+    assert models["pyramidal"].opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert base.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    assert (models["iter3"].opt.iterations, models["iter3"].opt.ls_iterations) == (3, 4)
+    assert models["no_pad_surface"].npair == 11 - 4  # 2 pads x (table, platform)
+    assert models["object_only"].npair == 2  # block on table and platform
+    with pytest.raises(ValueError, match="unknown variant 'fast'"):
+        pp.variant_mjcf(xml, "fast")
+    out = tmp_path / "p.json"
+    for argv in (["--variants", "fast"], ["--batch", "0"], ["--steps", "0"]):
+        with pytest.raises(SystemExit) as exit_:
+            pp.main([*argv, "--out", str(out)])
+        assert exit_.value.code == 2
+        assert capsys.readouterr().err.count("\n") == 1
+    assert not out.exists()

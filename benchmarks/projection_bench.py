@@ -24,13 +24,15 @@ import time
 
 
 def _git_sha() -> str | None:
-    """HEAD's sha; outside a git checkout (a copied tree) ``$DPADAPT_GIT_SHA`` if set."""
+    """``$DPADAPT_GIT_SHA`` if set (a copied tree whose .git may be stale), else HEAD's sha."""
+    if os.environ.get("DPADAPT_GIT_SHA"):
+        return os.environ["DPADAPT_GIT_SHA"]
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, timeout=10
         )
     except (OSError, subprocess.SubprocessError):
-        return os.environ.get("DPADAPT_GIT_SHA") or None
+        return None
     return out.stdout.strip() or None
 
 

@@ -560,8 +560,15 @@ def batch_size(total: int, limit: int, devices: int = 1) -> int:
 
 
 def _tree_dirty() -> bool:
-    """Whether tracked files differ from the commit (the sha alone would not say so)."""
+    """Whether tracked files differ from the commit (the sha alone would not say so).
+
+    False where ``$DPADAPT_GIT_SHA`` names the commit: the caller vouches for the tree.
+    """
+    import os
     import subprocess
+
+    if os.environ.get("DPADAPT_GIT_SHA"):
+        return False
 
     try:
         out = subprocess.run(

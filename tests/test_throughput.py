@@ -186,3 +186,15 @@ def test_physics_profile_variants_change_what_they_say(tmp_path, capsys):
         assert exit_.value.code == 2
         assert capsys.readouterr().err.count("\n") == 1
     assert not out.exists()
+
+
+def test_roofline_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
+    from benchmarks import roofline
+
+    out = tmp_path / "r.json"
+    for argv in (["--batch", "0"], ["--task", "stack"], ["--policy", str(tmp_path / "none")]):
+        with pytest.raises(SystemExit) as exit_:
+            roofline.main([*argv, "--out", str(out)])
+        assert exit_.value.code == 2
+        assert capsys.readouterr().err.count("\n") == 1
+    assert not out.exists()

@@ -8,6 +8,8 @@ Each variant edits the scene's MJCF (Franka + G0) and nothing else:
 - ``base``: the benchmark's scene as shipped;
 - ``pyramidal``: the pyramidal friction cone instead of the elliptic one;
 - ``iter3``: 3 solver / 4 line-search iterations instead of 5 / 8;
+- ``edge_pad_surface``: the pads touch the table and platform through capsules along their
+  lower edges (``SceneOptions(pad_contact="edge")``: 2 contacts a pair instead of 4);
 - ``no_pad_surface``: no pad-vs-table/platform contact pairs (what those contacts cost);
 - ``object_only``: only the object's contacts with the surfaces (no gripper contacts:
   near the floor of the rest of the step; MJX 3.17's solver does not trace with none).
@@ -30,7 +32,7 @@ from pathlib import Path
 from benchmarks import report
 from benchmarks._cli import OneLineParser, check_output_file, fail
 
-VARIANTS = ("base", "pyramidal", "iter3", "no_pad_surface", "object_only")
+VARIANTS = ("base", "pyramidal", "iter3", "edge_pad_surface", "no_pad_surface", "object_only")
 
 
 def variant_mjcf(xml: str, variant: str) -> str:
@@ -41,6 +43,12 @@ def variant_mjcf(xml: str, variant: str) -> str:
         out = xml.replace('cone="elliptic"', 'cone="pyramidal"')
     elif variant == "iter3":
         out = xml.replace('iterations="5" ls_iterations="8"', 'iterations="3" ls_iterations="4"')
+    elif variant == "edge_pad_surface":  # as SceneOptions(pad_contact="edge") builds it
+        out = re.sub(
+            r'<pair geom1="pad_(\w+)" geom2="(table|platform)"',
+            r'<pair geom1="edge_\1" geom2="\2"',
+            xml,
+        )
     elif variant == "no_pad_surface":
         out = re.sub(r'<pair geom1="pad_\w+" geom2="(table|platform)"[^>]*/>', "", xml)
     elif variant == "object_only":

@@ -92,10 +92,18 @@ def gripper_mjcf(g: GripperSpec) -> str:
             f'{shaft_half:.6g}" pos="0 {sign * t / 2:.6g} {shaft_half:.6g}" '
             f'rgba="0.2 0.2 0.2 1"/>'
         )
+        # The pad's lower edge as a capsule (no mass, hidden): what touches the table and
+        # platform when SceneOptions.pad_contact is "edge" (only contact pairs collide).
+        r = t / 2
+        edge_z = pad_z + g.pad_height / 2 - r
+        half = max(g.pad_width / 2 - r, 1e-4)
         lines += [
             f'<geom name="pad_{side}" type="box" size="{g.pad_width / 2:.6g} {t / 2:.6g} '
             f'{g.pad_height / 2:.6g}" pos="0 {sign * t / 2:.6g} {pad_z:.6g}" '
             f'rgba="0.1 0.1 0.1 1"/>',
+            f'<geom name="edge_{side}" type="capsule" size="{r:.6g}" mass="0" group="3" '
+            f'fromto="{-half:.6g} {sign * r:.6g} {edge_z:.6g} {half:.6g} {sign * r:.6g} '
+            f'{edge_z:.6g}"/>',
             "</body>",
         ]
     return "\n".join(lines)

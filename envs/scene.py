@@ -23,6 +23,7 @@ OBJECTS = ("block", "banana")
 TIMESTEP = 0.005  # s
 
 GRIP_GEOMS = ("pad_left", "pad_right", "palm")
+PAD_CONTACTS = ("box", "edge")  # SceneOptions.pad_contact; edge geoms: "edge_left/right"
 SURFACE_FRICTION = 0.8  # object <-> table / platform
 
 
@@ -36,6 +37,10 @@ class SceneOptions:
       object_xy: nominal object position on the table (pick_place, push) or platform (pour).
       platform_xy: platform centre.
       cup_xy: cup centre (pour).
+      pad_contact: what of each pad touches the table and platform: "box" (the pad itself,
+        box-plane / box-box, 4 contacts a pair) or "edge" (a capsule along the pad's lower
+        edge, 2 contacts a pair, cheaper; `PAD_CONTACTS`). The object always touches the
+        pad boxes.
     """
 
     object: str = "block"
@@ -43,8 +48,13 @@ class SceneOptions:
     object_xy: tuple[float, float] = (0.50, -0.12)
     platform_xy: tuple[float, float] = (0.50, 0.15)
     cup_xy: tuple[float, float] = (0.55, 0.12)
+    pad_contact: str = "box"
 
     def __post_init__(self):
+        if self.pad_contact not in PAD_CONTACTS:
+            raise ValueError(
+                f"pad_contact={self.pad_contact!r} is unknown: allowed {', '.join(PAD_CONTACTS)}"
+            )
         if self.object not in OBJECTS:
             raise ValueError(f"object={self.object!r} is unknown: known objects are {OBJECTS}")
         if not 0.02 <= self.platform_h <= 0.40:
@@ -116,8 +126,9 @@ def scene_mjcf(
     for gg in GRIP_GEOMS:
         for og in objects:
             pairs.append(_pair(gg, og, g.friction))
+        toucher = gg.replace("pad_", "edge_") if o.pad_contact == "edge" else gg
         for sg in surfaces:
-            pairs.append(_pair(gg, sg, SURFACE_FRICTION))
+            pairs.append(_pair(toucher, sg, SURFACE_FRICTION))
     for og in objects:
         for sg in surfaces:
             pairs.append(_pair(og, sg, SURFACE_FRICTION))
@@ -216,6 +227,8 @@ class SceneIds:
         qpos address.
       grip_geoms, object_geoms, surface_geoms: geom ids of pads+palm, the object, table
         (+ platform).
+      surface_grip_geoms: the (left, right, palm) geoms paired with the surfaces: the pads,
+        or their edge capsules (``SceneOptions.pad_contact``).
     """
 
     arm_joint: np.ndarray
@@ -232,6 +245,7 @@ class SceneIds:
     grip_geoms: np.ndarray
     object_geoms: np.ndarray
     surface_geoms: np.ndarray
+    surface_grip_geoms: np.ndarray
 
 
 def scene_ids(m: mujoco.MjModel) -> SceneIds:
@@ -272,4 +286,14 @@ def scene_ids(m: mujoco.MjModel) -> SceneIds:
         grip_geoms=np.array([gid(n) for n in GRIP_GEOMS]),
         object_geoms=np.array(object_geoms, dtype=int),
         surface_geoms=np.array(surfaces),
+        surface_grip_geoms=np.array([_surface_toucher(m, gid, n, surfaces) for n in GRIP_GEOMS]),
     )
+
+
+def _surface_toucher(m: mujoco.MjModel, gid, name: str, surfaces: list[int]) -> int:
+    """The geom standing for grip geom ``name`` in the pairs with the surfaces."""
+    edge = gid(name.replace("pad_", "edge_")) if name.startswith("pad_") else -1
+    paired = {int(g) for i in range(m.npair) for g in (m.pair_geom1[i], m.pair_geom2[i])}
+    if edge >= 0 and edge in paired:
+        return edge
+    return gid(name)

@@ -65,6 +65,31 @@ def test_pads_meet_tcp_and_open_to_max_opening(robot, gripper):
     assert m.actuator_ctrlrange[ids.width_act, 1] == pytest.approx(g.max_opening)
 
 
+@pytest.mark.parametrize("gripper", ["G0", "G1", "G5"])
+def test_pad_edges_reach_the_fingertips_and_take_the_surface_pairs(gripper):
+    """``pad_contact="edge"``: each pad's edge capsule spans the pad's width at its lower
+    end (same lowest point as the box at home, where the tool points down) and replaces
+    the pad in the surface pairs; the default keeps the pads."""
+    m = make_model("franka", gripper, "pick_place", pad_contact="edge")
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    mujoco.mj_kinematics(m, d)
+    ids = scene_ids(m)
+    edges = ids.surface_grip_geoms[:2]
+    assert [m.geom(int(i)).name for i in edges] == ["edge_left", "edge_right"]
+    for pad, edge in zip(ids.grip_geoms[:2], edges, strict=True):
+        pad_low = d.geom_xpos[pad][2] - np.abs(d.geom_xmat[pad].reshape(3, 3)[2]) @ m.geom_size[pad]
+        axis = d.geom_xmat[edge].reshape(3, 3)[:, 2]
+        r, half = m.geom_size[edge][:2]
+        edge_low = d.geom_xpos[edge][2] - abs(axis[2]) * half - r
+        assert abs(edge_low - pad_low) < 1e-9
+        assert abs(2 * (half + r) - GRIPPERS[gripper].pad_width) < 1e-9
+    default = scene_ids(make_model("franka", gripper, "pick_place"))
+    np.testing.assert_array_equal(default.surface_grip_geoms, default.grip_geoms)
+    with pytest.raises(ValueError, match="pad_contact='sphere' is unknown: allowed box, edge"):
+        make_model("franka", gripper, "pick_place", pad_contact="sphere")
+
+
 @pytest.mark.parametrize(
     "changes,field",
     [

@@ -176,6 +176,14 @@ def test_physics_profile_variants_change_what_they_say(tmp_path, capsys):
     assert base.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
     assert (models["iter3"].opt.iterations, models["iter3"].opt.ls_iterations) == (3, 4)
     assert models["no_pad_surface"].npair == 11 - 4  # 2 pads x (table, platform)
+    edge = models["edge_pad_surface"]
+    assert edge.npair == 11
+    names = {
+        frozenset((edge.geom(int(a)).name, edge.geom(int(b)).name))
+        for a, b in zip(edge.pair_geom1, edge.pair_geom2, strict=True)
+    }
+    assert {"edge_left", "table"} in names and {"pad_left", "table"} not in names
+    assert {"pad_left", "block_geom"} in names  # the object still meets the pad boxes
     assert models["object_only"].npair == 2  # block on table and platform
     with pytest.raises(ValueError, match="unknown variant 'fast'"):
         pp.variant_mjcf(xml, "fast")

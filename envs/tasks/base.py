@@ -376,6 +376,7 @@ class Task:
         self.obs_layout = obs_layout(self.has_cup)
         self._grip = np.asarray(self.ids.grip_geoms)  # pad_left, pad_right, palm
         self._surfaces = np.asarray(self.ids.surface_geoms)
+        self._surface_grip = np.asarray(self.ids.surface_grip_geoms)  # pads or their edges
         self._object_geoms = np.asarray(self.ids.object_geoms)
 
     # -- task hooks -------------------------------------------------------------------
@@ -517,7 +518,7 @@ class Task:
 
     def surface_force(self, d: mjx.Data) -> jax.Array:
         """Total normal force (N) of pads + palm on the table and platform."""
-        mask = self._between(d, self._grip, self._surfaces)
+        mask = self._between(d, self._surface_grip, self._surfaces)
         return jnp.sum(jnp.where(mask, self._normal_forces(d), 0.0))
 
     def pad_forces(self, d: mjx.Data) -> jax.Array:

@@ -131,18 +131,32 @@ def task_surface(env: Task, margin: float = DEFAULT_MARGIN) -> me.Surface:
     )
 
 
+def task_platform_shift(env: Task) -> float:
+    """The task-requirement shift h of DESIGN section 7 (paper case 3): how much higher the
+    pick_place platform of ``env`` is than the demonstrations' (the task's default config,
+    which `benchmarks.collect` records). 0 for push and pour."""
+    if env.name != "pick_place":
+        return 0.0
+    return float(env.config.platform_h - type(env.config)().platform_h)
+
+
 def gripper_contexts(
     env: Task,
     *,
     base: str | GripperSpec = BASE_GRIPPER,
     grasp_width: float | None = None,
-    platform_shift: float = 0.0,
+    platform_shift: float | None = None,
     surface: me.Surface | None = None,
     rotation_on: float | None = None,
     eps_safe: float = proj.ProjectionSettings.eps_safe,
 ) -> me.InferenceContext:
-    """One `InferenceContext` per gripper of ``env`` (leaves [G]), for `make_policy_rollout`."""
+    """One `InferenceContext` per gripper of ``env`` (leaves [G]), for `make_policy_rollout`.
+
+    ``platform_shift`` defaults to `task_platform_shift(env)`: a 0.22 m platform is 0.13 m above
+    the demonstrations' 0.09 m, which the adapting methods subtract after the grasp.
+    """
     base = get_gripper(base)
+    shift = task_platform_shift(env) if platform_shift is None else platform_shift
     width = object_width(env) if grasp_width is None else float(grasp_width)
     surface = task_surface(env) if surface is None else surface
     rotation = float(env.has_cup) if rotation_on is None else rotation_on
@@ -153,7 +167,7 @@ def gripper_contexts(
                 g,
                 grasp_width_base=width,
                 grasp_width_new=width,
-                platform_shift=platform_shift,
+                platform_shift=shift,
             ),
             fingertip_offset=g.fingertip_offset,
             surface=surface,

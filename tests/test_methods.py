@@ -552,3 +552,17 @@ def test_safety_rows_start_from_the_commanded_height():
     lagging = me.safety_problem(actions, obs, _context(0.0).replace(command_dz=-0.012), normalizer)
     np.testing.assert_allclose(measured.z0, 0.30 - NEW.fingertip_offset, atol=1e-6)
     np.testing.assert_allclose(lagging.z0, measured.z0 - 0.012, atol=1e-6)
+
+
+def test_case3_platform_shift_reaches_the_contexts():
+    """A pick_place platform 0.13 m above the demonstrations' (case 3: 0.22 vs 0.09 m) is
+    the adapting methods' task-requirement shift h (DESIGN section 7); push has none."""
+    import envs
+    from dpadapt_jax import rollout as ro
+
+    high = envs.load("pick_place", robot="kuka", gripper=["G5", "G6"], platform_h=0.22)
+    assert ro.task_platform_shift(high) == pytest.approx(0.13)
+    contexts = ro.gripper_contexts(high)
+    np.testing.assert_allclose(np.asarray(contexts.adaptation.platform_shift), [0.13, 0.13], atol=1e-6)
+    assert ro.task_platform_shift(envs.load("pick_place", gripper="G0")) == 0.0
+    assert ro.task_platform_shift(envs.load("push", gripper="G0")) == 0.0

@@ -563,6 +563,8 @@ def test_case3_platform_shift_reaches_the_contexts():
     high = envs.load("pick_place", robot="kuka", gripper=["G5", "G6"], platform_h=0.22)
     assert ro.task_platform_shift(high) == pytest.approx(0.13)
     contexts = ro.gripper_contexts(high)
-    np.testing.assert_allclose(np.asarray(contexts.adaptation.platform_shift), [0.13, 0.13], atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(contexts.adaptation.platform_shift), [0.13, 0.13], atol=1e-6
+    )
     assert ro.task_platform_shift(envs.load("pick_place", gripper="G0")) == 0.0
     assert ro.task_platform_shift(envs.load("push", gripper="G0")) == 0.0

@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 from benchmarks import report
-from benchmarks._cli import OneLineParser, check_output_file, fail
+from benchmarks._cli import OneLineParser, check_output_file
 
 VARIANTS = ("base", "pyramidal", "iter3", "edge_pad_surface", "no_pad_surface", "object_only")
 
@@ -121,31 +121,28 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="JSON to write (rewritten after every row)")
     args = p.parse_args(argv)
     if args.task not in TASKS:
-        fail(f"benchmarks.physics_profile: error: unknown --task {args.task!r}; known: {TASKS}")
+        p.error(f"unknown --task {args.task!r}; known: {TASKS}")
     try:
         batches = [int(b) for b in args.batch.split(",") if b]
     except ValueError:
         batches = []
     if not batches or not all(1 <= b <= 1_000_000 for b in batches):
-        fail(f"benchmarks.physics_profile: error: --batch {args.batch!r}: integers in [1, 1e6]")
+        p.error(f"--batch {args.batch!r}: integers in [1, 1e6]")
     variants = [v for v in args.variants.split(",") if v]
     bad = [v for v in variants if v not in VARIANTS]
     if bad or not variants:
-        fail(
-            f"benchmarks.physics_profile: error: unknown --variants {bad or variants}; "
-            f"known: {', '.join(VARIANTS)}"
-        )
+        p.error(f"unknown --variants {bad or variants}; known: {', '.join(VARIANTS)}")
     for name, value, low, high in (
         ("steps", args.steps, 1, 100_000),
         ("repeats", args.repeats, 1, 100),
     ):
         if not low <= value <= high:
-            fail(f"benchmarks.physics_profile: error: --{name}={value}: allowed [{low}, {high}]")
+            p.error(f"--{name}={value}: allowed [{low}, {high}]")
     out = Path(args.out)
     try:
         check_output_file("--out", out)
     except ValueError as err:
-        fail(f"benchmarks.physics_profile: error: {err}")
+        p.error(str(err))
 
     import jax
 

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from benchmarks import report
-from benchmarks._cli import OneLineParser, check_output_file, fail
+from benchmarks._cli import OneLineParser, check_output_file
 
 
 def _cost(compiled) -> dict:
@@ -93,17 +93,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="JSON to write")
     args = p.parse_args(argv)
     if args.task not in TASKS:
-        fail(f"benchmarks.roofline: error: unknown --task {args.task!r}; known: {TASKS}")
+        p.error(f"unknown --task {args.task!r}; known: {TASKS}")
     if not 1 <= args.batch <= 65_536:
-        fail(f"benchmarks.roofline: error: --batch={args.batch}: allowed [1, 65536]")
+        p.error(f"--batch={args.batch}: allowed [1, 65536]")
     policy = Path(args.policy or f"results/policies/{args.task}/diffusion")
     if not policy.is_dir():
-        fail(f"benchmarks.roofline: error: --policy {str(policy)!r} does not exist")
+        p.error(f"--policy {str(policy)!r} does not exist")
     out = Path(args.out)
     try:
         check_output_file("--out", out)
     except ValueError as err:
-        fail(f"benchmarks.roofline: error: {err}")
+        p.error(str(err))
     record = measure(args.task, policy, args.batch)
     report.write_atomic(out, json.dumps(record, indent=1) + "\n")
     print(json.dumps(record, indent=1))

@@ -266,6 +266,7 @@ def scene_ids(m: mujoco.MjModel) -> SceneIds:
             obj_qpos = int(m.jnt_qposadr[m.body_jntadr[b]])
     object_geoms = [i for i in range(m.ngeom) if obj_body >= 0 and m.geom_bodyid[i] == obj_body]
     surfaces = [g for g in (gid("table"), gid("platform")) if g >= 0]
+    paired = {int(g) for pair in zip(m.pair_geom1, m.pair_geom2, strict=True) for g in pair}
     flange = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "flange")
     return SceneIds(
         arm_joint=np.array(arm_j),
@@ -286,14 +287,12 @@ def scene_ids(m: mujoco.MjModel) -> SceneIds:
         grip_geoms=np.array([gid(n) for n in GRIP_GEOMS]),
         object_geoms=np.array(object_geoms, dtype=int),
         surface_geoms=np.array(surfaces),
-        surface_grip_geoms=np.array([_surface_toucher(m, gid, n, surfaces) for n in GRIP_GEOMS]),
+        surface_grip_geoms=np.array([_surface_toucher(gid, n, paired) for n in GRIP_GEOMS]),
     )
 
 
-def _surface_toucher(m: mujoco.MjModel, gid, name: str, surfaces: list[int]) -> int:
-    """The geom standing for grip geom ``name`` in the pairs with the surfaces."""
+def _surface_toucher(gid, name: str, paired: set[int]) -> int:
+    """The geom standing for grip geom ``name`` in the pairs with the surfaces: its edge
+    capsule where that has pairs (``pad_contact="edge"``), else the geom itself."""
     edge = gid(name.replace("pad_", "edge_")) if name.startswith("pad_") else -1
-    paired = {int(g) for i in range(m.npair) for g in (m.pair_geom1[i], m.pair_geom2[i])}
-    if edge >= 0 and edge in paired:
-        return edge
-    return gid(name)
+    return edge if edge >= 0 and edge in paired else gid(name)

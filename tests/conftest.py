@@ -1,7 +1,33 @@
-"""Shared test setup: CPU only, and `envs` imported first so its XLA CPU flag is in place."""
+"""Shared test setup: CPU only, `envs` imported before JAX starts so its XLA CPU flag is in place, and the
+smoke sweep that the sweep and sharding tests share (one session run: it is the slowest fixture).
+"""
 
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+import time  # noqa: E402
+
+import pytest  # noqa: E402
+
 import envs  # noqa: E402,F401  (sets XLA_FLAGS before JAX creates its backend)
+
+
+def run_main(argv):
+    """`benchmarks.sweep.main` on string arguments; its exit code, also from SystemExit."""
+    from benchmarks.sweep import main
+
+    try:
+        return main([str(a) for a in argv])
+    except SystemExit as exit_:
+        return exit_.code
+
+
+@pytest.fixture(scope="session")
+def smoke(tmp_path_factory):
+    """The CSV of one uninterrupted ``--config smoke`` sweep on the shipped policies."""
+    out = tmp_path_factory.mktemp("sweep") / "smoke.csv"
+    t0 = time.perf_counter()
+    assert run_main(["--config", "smoke", "--out", out, "--quiet"]) == 0
+    print(f"\nsmoke sweep: {time.perf_counter() - t0:.1f} s")
+    return out

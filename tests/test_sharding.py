@@ -1,8 +1,9 @@
-"""Sharding the sweep over devices: 4 simulated CPU devices give exactly 1 device's cells.
+"""Sharding the sweep over devices: 3 simulated CPU devices give exactly 1 device's cells.
 
-The 4-device run is a subprocess with ``--xla_force_host_platform_device_count=4`` (the
-device count is fixed when JAX starts). With 3 episodes a cell, the BC and oracle batches
-(6 episodes) do not divide over 4 devices: they are padded to 8 and the padding is masked.
+The 3-device run is a subprocess with ``--xla_force_host_platform_device_count=3`` (the
+device count is fixed when JAX starts); the 1-device reference is the session's smoke sweep
+(conftest). Its batches (8 diffusion episodes, 4 BC, 4 oracle) do not divide over 3
+devices: they are padded to 9 and 6 and the padding is masked. Training runs on 4.
 """
 
 import csv
@@ -19,7 +20,6 @@ from benchmarks.sweep import main
 from dpadapt_jax import sharding
 
 REPO = Path(__file__).resolve().parents[1]
-ARGS = ["--config", "smoke", "--episodes", "3", "--quiet"]
 
 
 def cells(path):
@@ -27,16 +27,16 @@ def cells(path):
         return [{k: v for k, v in r.items() if k not in ("wall_s",)} for r in csv.DictReader(f)]
 
 
-def test_sweep_on_four_devices_matches_one_device(tmp_path):
-    one, four = tmp_path / "one.csv", tmp_path / "four.csv"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    cmd = [sys.executable, "-m", "benchmarks.sweep", *ARGS, "--devices", "4", "--out", str(four)]
+def test_sweep_on_three_devices_matches_one_device(tmp_path, smoke):
+    three = tmp_path / "three.csv"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=3")
+    args = ["--config", "smoke", "--quiet", "--devices", "3", "--out", str(three)]
+    cmd = [sys.executable, "-m", "benchmarks.sweep", *args]
     result = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-2000:]
-    assert main([*ARGS, "--devices", "1", "--out", str(one)]) == 0
-    rows = report.read_rows(four)
-    assert len(rows) == 8 and all(r["episodes"] == "3" for r in rows)
-    assert cells(four) == cells(one)  # every count, interval and QP violation
+    rows = report.read_rows(three)
+    assert len(rows) == 8 and all(r["episodes"] == "2" for r in rows)
+    assert cells(three) == cells(smoke)  # every count, interval and QP violation
 
 
 def test_mesh_helpers_pad_and_refuse():
@@ -50,7 +50,7 @@ def test_mesh_helpers_pad_and_refuse():
 
 def test_devices_out_of_range_is_bad_input(capsys):
     with pytest.raises(SystemExit) as exit_:
-        main([*ARGS, "--devices", "3", "--out", "unused.csv"])
+        main(["--config", "smoke", "--quiet", "--devices", "3", "--out", "unused.csv"])
     assert exit_.value.code == 2
     assert "--devices=3 is out of range: allowed [1, 1]" in capsys.readouterr().err
     assert not Path("unused.csv").exists()

@@ -1,8 +1,8 @@
 """benchmarks.sweep: the smoke sweep end to end on the shipped policies, resume, bad input.
 
-One uninterrupted smoke sweep (in-process; its compiled programs are cached for the other
-runs), one killed in a subprocess after its first batch and resumed, and the bad-input
-battery (exit 2, one line, no files).
+One uninterrupted smoke sweep (the session fixture ``smoke`` of conftest, in-process; its
+compiled programs are cached for the other runs), one killed in a subprocess after its first
+batch and resumed, and the bad-input battery (exit 2, one line, no files).
 """
 
 import csv
@@ -15,34 +15,19 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import run_main
 
 from benchmarks import report, sweep
-from benchmarks.sweep import main, parse_grid
+from benchmarks.sweep import parse_grid
 
 REPO = Path(__file__).resolve().parents[1]
 POLICIES = REPO / "results" / "policies"
 SMOKE_CELLS = 2 * 4  # G0, G1 x dp, dp_ap, bc, oracle
 
 
-def run_main(argv):
-    try:
-        return main([str(a) for a in argv])
-    except SystemExit as exit_:
-        return exit_.code
-
-
 def rows_without_wall(path):
     with open(path, newline="") as f:
         return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
-
-
-@pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sweep") / "smoke.csv"
-    t0 = time.perf_counter()
-    assert run_main(["--config", "smoke", "--out", out, "--quiet"]) == 0
-    print(f"\nsmoke sweep: {time.perf_counter() - t0:.1f} s")
-    return out
 
 
 def test_smoke_sweep_writes_a_valid_csv_table_and_plot(smoke):

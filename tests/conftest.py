@@ -1,5 +1,5 @@
-"""Shared test setup: CPU only, `envs` imported before JAX starts so its XLA CPU flag is in place, and the
-smoke sweep that the sweep and sharding tests share (one session run: it is the slowest fixture).
+"""Shared test setup: CPU only, `envs` imported before JAX starts (its XLA CPU flag), and the
+smoke sweep that the sweep and sharding tests share (one session run: the slowest fixture).
 """
 
 import os

@@ -45,6 +45,7 @@ DEFAULTS = dict(  # the no-argument sweep: <= 5 minutes on 2 CPU cores
     object=None,
     platform_h=None,
     start_pose=None,
+    pad_contact=None,
     grippers="G0,G1,G4",
     grid=None,
     methods="dp,dp_ap,oracle",
@@ -75,6 +76,7 @@ class Spec:
     object: str
     platform_h: float | None
     start_pose: str | None  # pick_place and pour; None: the task's default
+    pad_contact: str | None  # None: the task's default ("box")
     grippers: tuple  # GripperSpec
     methods: tuple[str, ...]
     episodes: int
@@ -95,6 +97,8 @@ class Spec:
             opts["platform_h"] = self.platform_h
         if self.start_pose is not None:
             opts["start_pose"] = self.start_pose
+        if self.pad_contact is not None:
+            opts["pad_contact"] = self.pad_contact
         if self.max_steps is not None:
             opts["max_steps"] = self.max_steps
         return opts
@@ -132,6 +136,11 @@ def _parser() -> argparse.ArgumentParser:
         "--start-pose",
         help="pick_place and pour: tcp (every TCP starts at G0's start; default) or joint "
         "(the robot's home joints)",
+    )
+    p.add_argument(
+        "--pad-contact",
+        help="box (the pads meet the table and platform; default) or edge (a capsule along "
+        "each pad's lower edge does: fewer contacts)",
     )
     p.add_argument("--grippers", help=f"comma list of catalogue ids ({', '.join(GRIPPERS)})")
     p.add_argument(
@@ -239,7 +248,7 @@ def build_spec(args: argparse.Namespace) -> Spec:
     from dpadapt_jax import methods as me
     from envs import GRIPPERS, ROBOTS, TASKS, get_gripper
     from envs.grippers import grid_gripper
-    from envs.scene import check_pairing
+    from envs.scene import PAD_CONTACTS, check_pairing
 
     if args.config not in CONFIGS:
         raise ValueError(f"unknown --config {args.config!r}; known: {', '.join(CONFIGS)}")
@@ -268,6 +277,11 @@ def build_spec(args: argparse.Namespace) -> Spec:
             raise ValueError(
                 f"--start-pose {v['start_pose']!r} is unknown; known: {', '.join(START_POSES)}"
             )
+
+    if v["pad_contact"] is not None and v["pad_contact"] not in PAD_CONTACTS:
+        raise ValueError(
+            f"--pad-contact {v['pad_contact']!r} is unknown; known: {', '.join(PAD_CONTACTS)}"
+        )
 
     grippers = []
     for name in _split(v["grippers"] or ""):
@@ -309,6 +323,8 @@ def build_spec(args: argparse.Namespace) -> Spec:
         overrides["platform_h"] = v["platform_h"]
     if v["start_pose"] is not None:
         overrides["start_pose"] = v["start_pose"]
+    if v["pad_contact"] is not None:
+        overrides["pad_contact"] = v["pad_contact"]
     if v["max_steps"] is not None:
         overrides["max_steps"] = v["max_steps"]
     make_config(v["task"], **overrides)  # validates platform_h and the rest
@@ -339,6 +355,7 @@ def build_spec(args: argparse.Namespace) -> Spec:
         object=obj,
         platform_h=v["platform_h"] if v["task"] != "push" else None,
         start_pose=v["start_pose"],
+        pad_contact=v["pad_contact"],
         grippers=tuple(grippers),
         methods=tuple(methods),
         episodes=v["episodes"],
@@ -402,7 +419,12 @@ def _check_existing(spec: Spec) -> None:
             raise ValueError(
                 f"{path} is not a sweep settings file ({err}): use another --out"
             ) from err
+        from envs.tasks import make_config
+
         want = json.loads(json.dumps(spec.settings()["task_config"]))
+        # A field added after the file was written held its default for those cells.
+        default = json.loads(json.dumps(dataclasses.asdict(make_config(spec.task))))
+        held = {**{f: default[f] for f in set(default) - set(held)}, **held}
         for field in sorted(set(held) | set(want)):
             if held.get(field) != want.get(field):
                 raise ValueError(

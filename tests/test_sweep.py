@@ -89,7 +89,21 @@ def test_other_settings_on_an_existing_output_are_refused(smoke, capsys):
     assert run_main(["--config", "smoke", "--out", smoke, "--start-pose", "joint"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "start_pose='tcp', not 'joint'" in err
+    assert run_main(["--config", "smoke", "--out", smoke, "--pad-contact", "edge"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pad_contact='box', not 'edge'" in err
     assert smoke.read_bytes() == before
+
+
+def test_a_settings_file_from_before_a_new_field_still_resumes(smoke, tmp_path, capsys):
+    out = tmp_path / "old.csv"
+    out.write_bytes(smoke.read_bytes())
+    settings = json.loads(sweep.settings_path(smoke).read_text())
+    del settings["task_config"]["pad_contact"]  # written before the field existed
+    sweep.settings_path(out).write_text(json.dumps(settings))
+    assert run_main(["--config", "smoke", "--out", out]) == 0  # every cell is finished
+    assert "all 8 cells are in" in capsys.readouterr().err
+    assert out.read_bytes() == smoke.read_bytes()
 
 
 BAD_INPUT = {
@@ -114,6 +128,7 @@ BAD_INPUT = {
     "platform on push": (["--task", "push", "--platform-h", "0.1"], "push has no platform"),
     "unknown start pose": (["--start-pose", "home"], "--start-pose 'home' is unknown; known: tcp"),
     "start pose on push": (["--task", "push", "--start-pose", "tcp"], "push starts with the"),
+    "unknown pad contact": (["--pad-contact", "disc"], "--pad-contact 'disc' is unknown; known:"),
     "unknown config": (["--config", "huge"], "unknown --config 'huge'"),
 }
 

@@ -211,6 +211,19 @@ def test_config_defaults_are_fresh_and_validated():
         a.replace(max_steps=0)
     case3 = envs.tasks.make_config("pick_place", platform_h=0.22, object="banana")
     assert case3.platform_h == 0.22 and case3.object == "banana"
+    with pytest.raises(ValueError, match="pad_contact='disc' is unknown: allowed box, edge"):
+        a.replace(pad_contact="disc")
+
+
+@pytest.mark.parametrize("task", ["pick_place", "push", "pour"])
+def test_pad_contact_reaches_the_scene_and_the_collision_geoms(task):
+    """Every task config passes ``pad_contact`` to its scene: with "edge" the collision
+    outcome reads the edge capsules' surface forces, by default the pads'."""
+    for mode, pads in (("box", ["pad_left", "pad_right"]), ("edge", ["edge_left", "edge_right"])):
+        env = envs.load(task, pad_contact=mode)
+        m = env.mj_models[0]
+        names = [m.geom(int(i)).name for i in env.ids.surface_grip_geoms]
+        assert names == [*pads, "palm"]
 
 
 def test_registry_errors_name_the_known_values():

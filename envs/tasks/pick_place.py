@@ -53,6 +53,8 @@ class PickPlaceConfig:
       collision_force: gripper-vs-table/platform force that counts as a collision (N).
       start_pose: "tcp" (the TCP starts where G0's does) or "joint" (the robot's home
         joints); see `envs.tasks.base.START_POSES`.
+      pad_contact: "box" (the pads themselves meet the table and platform) or "edge" (a
+        capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
     """
 
     object: str = "block"
@@ -64,6 +66,7 @@ class PickPlaceConfig:
     max_steps: int = 100
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
     start_pose: str = "tcp"
+    pad_contact: str = "box"
 
     def __post_init__(self):
         as_tuple(self, "object_xy", "platform_xy")
@@ -80,6 +83,7 @@ class PickPlaceConfig:
             "platform_h": self.platform_h,
             "object_xy": tuple(self.object_xy),
             "platform_xy": tuple(self.platform_xy),
+            "pad_contact": self.pad_contact,
         }
 
     def replace(self, **changes) -> PickPlaceConfig:

@@ -70,6 +70,8 @@ class PourConfig:
       collision_force: gripper-vs-table/platform force that counts as a collision (N).
       start_pose: "tcp" (the TCP starts where G0's does) or "joint" (the robot's home
         joints); see `envs.tasks.base.START_POSES`.
+      pad_contact: "box" (the pads themselves meet the table and platform) or "edge" (a
+        capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
     """
 
     platform_h: float = 0.09
@@ -81,6 +83,7 @@ class PourConfig:
     max_steps: int = 140
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
     start_pose: str = "tcp"
+    pad_contact: str = "box"
 
     def __post_init__(self):
         as_tuple(self, "object_xy", "cup_xy")
@@ -97,6 +100,7 @@ class PourConfig:
             "platform_h": self.platform_h,
             "object_xy": tuple(self.object_xy),
             "cup_xy": tuple(self.cup_xy),
+            "pad_contact": self.pad_contact,
         }
 
     def replace(self, **changes) -> PourConfig:

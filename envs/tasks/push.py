@@ -60,6 +60,8 @@ class PushConfig:
       max_rise: largest allowed object rise above its start height (m).
       max_steps: episode length limit (control steps, 10 Hz).
       collision_force: gripper-vs-table force that counts as a collision (N).
+      pad_contact: "box" (the pads themselves meet the table) or "edge" (a
+        capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
     """
 
     object: str = "block"
@@ -70,6 +72,7 @@ class PushConfig:
     max_rise: float = 0.01
     max_steps: int = 40
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
+    pad_contact: str = "box"
 
     def __post_init__(self):
         as_tuple(self, "object_xy")
@@ -87,7 +90,11 @@ class PushConfig:
             )
 
     def scene_options(self) -> dict:
-        return {"object": self.object, "object_xy": tuple(self.object_xy)}
+        return {
+            "object": self.object,
+            "object_xy": tuple(self.object_xy),
+            "pad_contact": self.pad_contact,
+        }
 
     def replace(self, **changes) -> PushConfig:
         return dataclasses.replace(self, **changes)

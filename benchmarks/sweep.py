@@ -56,7 +56,7 @@ DEFAULTS = dict(  # the no-argument sweep: <= 5 minutes on 2 CPU cores
 )
 CONFIGS = {  # --config presets; explicit arguments override them
     "default": {},
-    "smoke": dict(grippers="G0,G1", methods="dp,dp_ap,bc,oracle", episodes=2, max_steps=16),
+    "smoke": dict(grippers="G0,G1", methods="dp,dp_ap,bc,oracle", episodes=3, max_steps=16),
 }
 DEFAULT_BATCH = {"cpu": 64, "gpu": 4096}
 

@@ -1,9 +1,9 @@
-"""Sharding the sweep over devices: 3 simulated CPU devices give exactly 1 device's cells.
+"""Sharding the sweep over devices: 4 simulated CPU devices give exactly 1 device's cells.
 
-The 3-device run is a subprocess with ``--xla_force_host_platform_device_count=3`` (the
+The 4-device run is a subprocess with ``--xla_force_host_platform_device_count=4`` (the
 device count is fixed when JAX starts); the 1-device reference is the session's smoke sweep
-(conftest). Its batches (8 diffusion episodes, 4 BC, 4 oracle) do not divide over 3
-devices: they are padded to 9 and 6 and the padding is masked. Training runs on 4.
+(conftest). With its 3 episodes a cell, the BC and oracle batches (6 episodes) do not
+divide over 4 devices: they are padded to 8 and the padding is masked.
 """
 
 import csv
@@ -27,16 +27,16 @@ def cells(path):
         return [{k: v for k, v in r.items() if k not in ("wall_s",)} for r in csv.DictReader(f)]
 
 
-def test_sweep_on_three_devices_matches_one_device(tmp_path, smoke):
-    three = tmp_path / "three.csv"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=3")
-    args = ["--config", "smoke", "--quiet", "--devices", "3", "--out", str(three)]
+def test_sweep_on_four_devices_matches_one_device(tmp_path, smoke):
+    four = tmp_path / "four.csv"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    args = ["--config", "smoke", "--quiet", "--devices", "4", "--out", str(four)]
     cmd = [sys.executable, "-m", "benchmarks.sweep", *args]
     result = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-2000:]
-    rows = report.read_rows(three)
-    assert len(rows) == 8 and all(r["episodes"] == "2" for r in rows)
-    assert cells(three) == cells(smoke)  # every count, interval and QP violation
+    rows = report.read_rows(four)
+    assert len(rows) == 8 and all(r["episodes"] == "3" for r in rows)
+    assert cells(four) == cells(smoke)  # every count, interval and QP violation
 
 
 def test_mesh_helpers_pad_and_refuse():

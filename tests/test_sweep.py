@@ -38,7 +38,7 @@ def test_smoke_sweep_writes_a_valid_csv_table_and_plot(smoke):
     ] * 2
     assert {r["gripper"] for r in rows} == {"G0", "G1"}
     for r in rows:
-        assert r["episodes"] == "2" and r["seed"] == "0" and r["device"] == "cpu"
+        assert r["episodes"] == "3" and r["seed"] == "0" and r["device"] == "cpu"
         assert r["task"] == "pick_place" and r["platform_h"] == "0.0900"
         assert (r["qp_max_violation"] != "") == (r["method"] == "dp_ap")
         want = "expert" if r["method"] == "oracle" else "results/policies/pick_place/"

@@ -61,6 +61,17 @@ CONFIGS = {  # --config presets; explicit arguments override them
 DEFAULT_BATCH = {"cpu": 64, "gpu": 4096}
 
 
+OPTION_FIELDS = ("platform_h", "start_pose", "pad_contact", "max_steps")  # None: task default
+
+
+def task_options(task: str, obj: str, **given) -> dict:
+    """The task config overrides of a sweep: its object (not pour's) and each given field
+    of `OPTION_FIELDS` that is not None."""
+    opts = {} if task == "pour" else {"object": obj}
+    opts.update({name: value for name, value in given.items() if value is not None})
+    return opts
+
+
 @dataclasses.dataclass(frozen=True)
 class Cell:
     gripper: int  # index into the sweep's grippers
@@ -90,18 +101,8 @@ class Spec:
 
     def options(self) -> dict:
         """Task config overrides."""
-        opts = {}
-        if self.task != "pour":
-            opts["object"] = self.object
-        if self.platform_h is not None:
-            opts["platform_h"] = self.platform_h
-        if self.start_pose is not None:
-            opts["start_pose"] = self.start_pose
-        if self.pad_contact is not None:
-            opts["pad_contact"] = self.pad_contact
-        if self.max_steps is not None:
-            opts["max_steps"] = self.max_steps
-        return opts
+        given = {name: getattr(self, name) for name in OPTION_FIELDS}
+        return task_options(self.task, self.object, **given)
 
     def settings(self) -> dict:
         """The full task config the cells are run with (kept beside the CSV: `settings_path`)."""
@@ -318,15 +319,7 @@ def build_spec(args: argparse.Namespace) -> Spec:
 
     from envs.tasks import make_config
 
-    overrides = {} if v["task"] == "pour" else {"object": obj}
-    if v["platform_h"] is not None:
-        overrides["platform_h"] = v["platform_h"]
-    if v["start_pose"] is not None:
-        overrides["start_pose"] = v["start_pose"]
-    if v["pad_contact"] is not None:
-        overrides["pad_contact"] = v["pad_contact"]
-    if v["max_steps"] is not None:
-        overrides["max_steps"] = v["max_steps"]
+    overrides = task_options(v["task"], obj, **{name: v[name] for name in OPTION_FIELDS})
     make_config(v["task"], **overrides)  # validates platform_h and the rest
     obs_dim = me.obs_layout(v["task"] == "pour").obs_dim
 

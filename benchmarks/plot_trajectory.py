@@ -186,7 +186,7 @@ def validate(args: argparse.Namespace) -> dict:
         check_output_file("--video", strip_path(video))
 
     policy = Path(args.policy or DEFAULT_POLICY.format(task=args.task))
-    meta = _check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup)
+    meta = check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup)
     backend = choose_gl_backend() if video is not None else None
     return {
         "methods": methods,
@@ -200,7 +200,7 @@ def validate(args: argparse.Namespace) -> dict:
     }
 
 
-def _check_policy(policy: Path, task: str, has_cup: bool) -> dict:
+def check_policy(policy: Path, task: str, has_cup: bool) -> dict:
     from envs.tasks.base import OBS_SIZE
 
     if not policy.is_dir():

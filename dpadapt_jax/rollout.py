@@ -61,8 +61,10 @@ class PolicyRollout:
     [B] accumulated over the chunks run while the episode was undecided (counts summed,
     violations and penalty maxed); chunks: [B] chunks predicted while undecided;
     flange_z: [B, T] flange height after each step, or None (``record_z=False``);
-    obs: [B, T, Do] observation and qpos: [B, T, nq] MuJoCo positions after each step, or
-    None (``record_full=True`` records them, for trajectory figures and videos).
+    obs: [B, T, Do] observation and qpos: [B, T, nq] MuJoCo positions after each step,
+    actions: [B, T, Da] the executed actions and target: [B, T, 3] the controller's flange
+    target after each step, or None (``record_full=True`` records them, for trajectory
+    figures, videos and `benchmarks.diagnose`).
     """
 
     outcome: jax.Array
@@ -72,6 +74,8 @@ class PolicyRollout:
     flange_z: jax.Array | None
     obs: jax.Array | None = None
     qpos: jax.Array | None = None
+    actions: jax.Array | None = None
+    target: jax.Array | None = None
 
 
 _MAXED = ("qp_max_violation", "final_violation", "final_safety_violation", "final_penalty")
@@ -206,8 +210,9 @@ def make_policy_rollout(
       grasp_width: object width for the default table and the grasped flag (default: the
         task object's, `object_width`).
       record_z: also return the flange z trajectory [B, T].
-      record_full: also return the observations [B, T, Do] and qpos [B, T, nq] of every
-        step (memory grows with B x T; meant for a few episodes).
+      record_full: also return the observations [B, T, Do], qpos [B, T, nq], actions
+        [B, T, Da] and controller targets [B, T, 3] of every step (memory grows with B x T;
+        meant for a few episodes).
 
     ``run`` returns a `PolicyRollout`; ``run.traces()`` counts how often the program was
     traced (a retrace means a recompile). Method switches / contexts are data: swapping
@@ -284,27 +289,33 @@ def _program(env, config, n_chunks, layout, settings, record_z, record_full):
 
             def step_body(s, a):
                 s = env.step(s, a)
-                qpos = s.data.qpos if record_full else None
-                return s, (s.obs, s.obs[OBS_FLANGE_Z], qpos)
+                full = (s.data.qpos, a, s.ctrl.pos) if record_full else None
+                return s, (s.obs, s.obs[OBS_FLANGE_Z], full)
 
-            state, (obs, z, qpos) = jax.lax.scan(step_body, state, actions)
+            state, (obs, z, full) = jax.lax.scan(step_body, state, actions)
             history = jnp.concatenate([history, obs])[-to:]
-            kept = (z, obs, qpos) if record_full else (z, None, None)
+            kept = (z, obs, full) if record_full else (z, None, None)
             return (state, history, total, n_run + live.astype(jnp.int32)), kept
 
         init = (state, history, _zero_stats(), jnp.int32(0))
-        (final, _, total, n_run), (z, obs, qpos) = jax.lax.scan(
+        (final, _, total, n_run), (z, obs, full) = jax.lax.scan(
             chunk_body, init, jnp.arange(n_chunks)
         )
         done = final.metrics.done_step
+
+        def steps(x):  # [n_chunks, Ta, ...] -> [T, ...]
+            return x.reshape(n_steps, *x.shape[2:]) if record_full else None
+
         return PolicyRollout(
             outcome=oc.classify(final.metrics.outcome),
             length=jnp.where(done >= 0, done + 1, n_steps).astype(jnp.int32),
             stats=total,
             chunks=n_run,
             flange_z=z.reshape(n_steps) if record_z else None,
-            obs=obs.reshape(n_steps, -1) if record_full else None,
-            qpos=qpos.reshape(n_steps, -1) if record_full else None,
+            obs=steps(obs),
+            qpos=steps(full[0]) if record_full else None,
+            actions=steps(full[1]) if record_full else None,
+            target=steps(full[2]) if record_full else None,
         )
 
     def program(params, normalizer, table, width, rngs, configs, switches, contexts):

@@ -1,0 +1,318 @@
+"""Why episodes fail: per-episode traces and measures of one sweep cell.
+
+    python -m benchmarks.diagnose --task pick_place --robot kuka --gripper G5 --method dp_ap \
+        [--object block] [--platform-h 0.22] [--episodes 16] [--seed 0] [--policy DIR] \
+        [--max-steps N] [--out JSON] [--npz NPZ]
+
+Runs the first ``--episodes`` episodes of a sweep cell (the sweep's keys,
+``episode_keys(seed, 0, N)``: episode i here is episode i of the sweep's cell) with one
+diffusion method, recording every control step, and reports per episode:
+
+- ``outcome`` and ``steps`` (the deciding step, as in the sweep);
+- ``close_step``: the first step whose commanded jaw opening is below the object's width (the
+  policy closing the jaws; None if it never does), and there the flange height
+  ``close_flange_z``, the fingertips' height above the object's origin (the block's centre)
+  ``close_tip_above_object_origin`` (fingertip_offset below the flange, tool pointing down)
+  and the object's horizontal displacement from its start ``close_object_shift``;
+- ``max_object_shift_before_lift``: the largest horizontal displacement of the object before it
+  first rises 1 cm (pushed by the jaws on the way down);
+- tracking: ``track_mean`` / ``track_max``, the distance between the controller's flange target
+  and the flange after each step up to close_step (the arm's lag behind the commands), and
+  ``command_speed`` / ``flange_speed``, the mean commanded and achieved flange displacement
+  per step over the same steps;
+- ``contacts``: for a failed episode, the geom pairs within 2 mm at its deciding step (C
+  MuJoCo ``mj_forward`` on the recorded positions).
+
+The JSON (``--out``; default ``out/diagnose_{task}_{robot}_{gripper}_{method}.json``) holds the
+settings, the rows and a summary (means over successes and over failures); ``--npz`` also
+keeps the raw traces (obs, actions, controller targets, qpos; [N, T, ...]). Every argument is
+checked before anything is compiled; a problem prints one line to stderr and exits with
+code 2. Runs on any backend; on CPU keep ``--episodes`` small (a few minutes for 16).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from benchmarks._cli import OneLineParser, check_output_file, check_scene, fail
+
+PROG = "benchmarks.diagnose"
+DEFAULT_OUT = "out/diagnose_{task}_{robot}_{gripper}_{method}.json"
+CONTACT_DIST = 0.002  # m: contacts reported at a failure's deciding step
+LIFT_DZ = 0.01  # m: the object has risen (ends the "before lift" window)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = OneLineParser(prog=PROG, description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="pick_place", help="pick_place, push or pour")
+    parser.add_argument("--robot", default="franka", help="franka or kuka")
+    parser.add_argument("--gripper", default="G0", help="catalogue id G0..G6")
+    parser.add_argument("--method", default="dp_ap", help="one diffusion method")
+    parser.add_argument("--object", default=None, help="block or banana (pick_place, push)")
+    parser.add_argument("--platform-h", type=float, default=None, help="platform height (m)")
+    parser.add_argument("--episodes", type=int, default=16)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policy", default=None, help="exported diffusion policy directory")
+    parser.add_argument("--max-steps", type=int, default=None, help="override max_steps")
+    parser.add_argument("--out", default=None, help=f"JSON path (default {DEFAULT_OUT})")
+    parser.add_argument("--npz", default=None, help="also write the raw traces here")
+    return parser
+
+
+def validate(args: argparse.Namespace) -> dict:
+    """Checks every argument without compiling or writing anything; returns the plan."""
+    from benchmarks.plot_trajectory import DEFAULT_POLICY, check_policy, parse_methods
+    from benchmarks.sweep import TASK_OBJECTS, task_options
+    from envs.tasks import ALL_TASKS, make_config
+
+    check_scene(args.task, args.robot, args.gripper)
+    methods = parse_methods(args.method)
+    if len(methods) != 1:
+        raise ValueError(f"--method {args.method!r}: name one diffusion method")
+    method = methods[0]
+    objects = TASK_OBJECTS[args.task]
+    obj = args.object or objects[0]
+    if obj not in objects:
+        raise ValueError(f"--object {obj!r} for task {args.task}: allowed {', '.join(objects)}")
+    if args.episodes < 1:
+        raise ValueError(f"--episodes={args.episodes}: allowed >= 1")
+    options = task_options(args.task, obj, platform_h=args.platform_h, max_steps=args.max_steps)
+    try:
+        config = make_config(args.task, **options)
+    except ValueError as err:
+        raise ValueError(f"task config: {err}") from None
+    out = Path(
+        args.out
+        or DEFAULT_OUT.format(task=args.task, robot=args.robot, gripper=args.gripper, method=method)
+    )
+    if out.suffix.lower() != ".json":
+        raise ValueError(f"--out {str(out)!r} must end with .json")
+    check_output_file("--out", out)
+    npz = None
+    if args.npz is not None:
+        npz = Path(args.npz)
+        if npz.suffix.lower() != ".npz":
+            raise ValueError(f"--npz {str(npz)!r} must end with .npz")
+        check_output_file("--npz", npz)
+    policy = Path(args.policy or DEFAULT_POLICY.format(task=args.task))
+    meta = check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup)
+    return {
+        "method": method,
+        "object": obj,
+        "config": config,
+        "out": out,
+        "npz": npz,
+        "policy": policy,
+        "meta": meta,
+    }
+
+
+def run_cell(args: argparse.Namespace, plan: dict) -> dict:
+    """The cell's episodes with every step recorded (numpy arrays)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import envs
+    from dpadapt_jax import checkpoint
+    from dpadapt_jax import methods as me
+    from dpadapt_jax import rollout as ro
+    from envs.tasks.rollout import episode_keys
+
+    env = envs.load(args.task, robot=args.robot, gripper=[args.gripper], config=plan["config"])
+    policy_config, params, normalizer = checkpoint.load_policy(plan["policy"])
+    n_chunks = -(-env.max_steps // policy_config.n_action_steps)
+    run = ro.make_policy_rollout(
+        env,
+        policy_config,
+        normalizer,
+        n_chunks=n_chunks,
+        layout=me.obs_layout(env.has_cup),
+        record_full=True,
+    )
+    n = args.episodes
+    rngs = episode_keys(args.seed, 0, n)
+    switches = ro.mixed_batch([plan["method"]] * n, policy_config.num_inference_steps)
+    out = jax.device_get(run(params, rngs, jnp.zeros(n, jnp.int32), switches))
+    reset = jax.jit(jax.vmap(lambda k: env.reset(ro.episode_keys_split(k)[0], 0).obs))
+    obs0 = np.asarray(reset(rngs))
+    steps = env.max_steps
+    return {
+        "env": env,
+        "width": ro.object_width(env),
+        "outcome": np.asarray(out.outcome),
+        "length": np.minimum(np.asarray(out.length), steps),
+        "obs": np.concatenate([obs0[:, None], np.asarray(out.obs)[:, :steps]], axis=1),
+        "actions": np.asarray(out.actions)[:, :steps],
+        "target": np.asarray(out.target)[:, :steps],
+        "qpos": np.asarray(out.qpos)[:, :steps],
+    }
+
+
+def episode_measures(
+    obs, actions, target, length: int, width: float, fingertip_offset: float
+) -> dict:
+    """The measures of one episode from its traces (obs [T+1, Do] from the reset state on;
+    actions / target [T, ...]; step t's action leads from obs[t] to obs[t + 1])."""
+    import numpy as np
+
+    from envs.tasks.base import ACT_TRANSLATION, ACT_WIDTH, OBS_FLANGE_POS, OBS_OBJECT_POS
+
+    flange = obs[:, OBS_FLANGE_POS]
+    objpos = obs[:, OBS_OBJECT_POS]
+    shift = np.linalg.norm(objpos[:, :2] - objpos[0, :2], axis=1)
+    risen = np.nonzero(objpos[: length + 1, 2] > objpos[0, 2] + LIFT_DZ)[0]
+    lift = int(risen[0]) if risen.size else length + 1
+    closing = np.nonzero(actions[:length, ACT_WIDTH] < width)[0]
+    close = int(closing[0]) if closing.size else None
+    end = close if close is not None else length  # the approach: steps before closing
+    window = slice(0, max(end, 1))
+    lag = np.linalg.norm(target[window] - flange[1 : end + 1 if end else 2], axis=1)
+    row = {
+        "close_step": close,
+        "close_flange_z": None,
+        "close_tip_above_object_origin": None,
+        "close_object_shift": None,
+        "max_object_shift_before_lift": float(shift[: max(lift, 1)].max()),
+        "track_mean": float(lag.mean()),
+        "track_max": float(lag.max()),
+        "command_speed": float(np.linalg.norm(actions[window, ACT_TRANSLATION], axis=1).mean()),
+        "flange_speed": float(
+            np.linalg.norm(np.diff(flange[: max(end, 1) + 1], axis=0), axis=1).mean()
+        ),
+    }
+    if close is not None:
+        row["close_flange_z"] = float(flange[close, 2])
+        tip = flange[close, 2] - fingertip_offset
+        row["close_tip_above_object_origin"] = float(tip - objpos[close, 2])
+        row["close_object_shift"] = float(shift[close])
+    return row
+
+
+def failure_contacts(model, qpos) -> list[dict]:
+    """Geom pairs within `CONTACT_DIST` at positions ``qpos`` (C MuJoCo)."""
+    import mujoco
+    import numpy as np
+
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos
+    mujoco.mj_forward(model, data)
+
+    def name(g: int) -> str:
+        return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
+
+    found = {}
+    for c in data.contact[: data.ncon]:
+        if c.dist < CONTACT_DIST:
+            pair = tuple(sorted((name(c.geom1), name(c.geom2))))
+            found[pair] = min(found.get(pair, np.inf), float(c.dist))
+    return [{"geoms": list(p), "dist_mm": round(d * 1000, 2)} for p, d in sorted(found.items())]
+
+
+def summarize(rows: list[dict]) -> dict:
+    import numpy as np
+
+    keys = [k for k, v in rows[0].items() if isinstance(v, float) or k.startswith("close_")]
+    keys = [k for k in keys if k not in ("outcome", "steps", "episode", "close_step")]
+
+    def means(group):
+        out = {"episodes": len(group)}
+        for k in keys:
+            vals = [r[k] for r in group if r[k] is not None]
+            out[k] = round(float(np.mean(vals)), 5) if vals else None
+        return out
+
+    outcomes = {}
+    for r in rows:
+        outcomes[r["outcome"]] = outcomes.get(r["outcome"], 0) + 1
+    ok = [r for r in rows if r["outcome"] == "success"]
+    bad = [r for r in rows if r["outcome"] != "success"]
+    return {"outcomes": outcomes, "success": means(ok), "failure": means(bad)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        plan = validate(args)
+    except ValueError as err:
+        fail(f"{PROG}: error: {err}")
+
+    import numpy as np
+
+    from envs.tasks.outcomes import OUTCOMES
+
+    cell = run_cell(args, plan)
+    env = cell["env"]
+    gripper = env.grippers[0]
+    model = env.mj_models[0]
+    rows = []
+    for i in range(args.episodes):
+        length = int(cell["length"][i])
+        outcome = OUTCOMES[int(cell["outcome"][i])]
+        row = {"episode": i, "outcome": outcome, "steps": length}
+        row.update(
+            episode_measures(
+                cell["obs"][i],
+                cell["actions"][i],
+                cell["target"][i],
+                length,
+                cell["width"],
+                gripper.fingertip_offset,
+            )
+        )
+        if outcome != "success":
+            row["contacts"] = failure_contacts(model, cell["qpos"][i, max(length - 1, 0)])
+        rows.append(row)
+        print(
+            f"ep {i:3d} {outcome:13s} steps {length:3d} close {row['close_step']} "
+            f"shift@close {_mm(row['close_object_shift'])} "
+            f"max shift {_mm(row['max_object_shift_before_lift'])} "
+            f"tip-above-origin@close {_mm(row['close_tip_above_object_origin'])} "
+            f"track {_mm(row['track_mean'])}/{_mm(row['track_max'])}"
+            + ("" if outcome == "success" else f" contacts {_pairs(row['contacts'])}")
+        )
+    doc = {
+        "task": args.task,
+        "robot": args.robot,
+        "gripper": args.gripper,
+        "method": plan["method"],
+        "object": plan["object"],
+        "platform_h": getattr(plan["config"], "platform_h", None),
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "policy": str(plan["policy"]),
+        "policy_step": plan["meta"].get("exported_from_step"),
+        "object_width": cell["width"],
+        "fingertip_offset": gripper.fingertip_offset,
+        "units": "m (distances), m per 10 Hz step (speeds)",
+        "summary": summarize(rows),
+        "rows": rows,
+    }
+    plan["out"].parent.mkdir(parents=True, exist_ok=True)
+    tmp = plan["out"].with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    tmp.replace(plan["out"])
+    if plan["npz"] is not None:
+        plan["npz"].parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(
+            plan["npz"],
+            **{k: cell[k] for k in ("obs", "actions", "target", "qpos", "outcome", "length")},
+        )
+    print(json.dumps(doc["summary"]))
+    print(f"wrote {plan['out']}" + (f" and {plan['npz']}" if plan["npz"] else ""))
+    return 0
+
+
+def _mm(value) -> str:
+    return "-" if value is None else f"{value * 1000:.1f}mm"
+
+
+def _pairs(contacts: list[dict]) -> str:
+    return ", ".join("-".join(c["geoms"]) for c in contacts) or "none"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,5 +1,7 @@
-"""Shared test setup: CPU only, `envs` imported before JAX starts (its XLA CPU flag), and the
-smoke sweep that the sweep and sharding tests share (one session run: the slowest fixture).
+"""Shared test setup: CPU only, `envs` imported before JAX starts (its XLA CPU flag), the
+smoke sweep that the sweep and sharding tests share (one session run: the slowest fixture),
+and a tiny push policy that the trajectory-figure and diagnosis tests share (the same
+rollout program, so it compiles once).
 """
 
 import os
@@ -7,6 +9,7 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
@@ -31,3 +34,16 @@ def smoke(tmp_path_factory):
     assert run_main(["--config", "smoke", "--out", out, "--quiet"]) == 0
     print(f"\nsmoke sweep: {time.perf_counter() - t0:.1f} s")
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_push_policy(tmp_path_factory):
+    """A push diffusion policy of the tiny preset trained for 20 steps (plumbing only)."""
+    from benchmarks import train
+
+    root = tmp_path_factory.mktemp("policy")
+    data = Path(__file__).resolve().parents[1] / "results" / "datasets" / "push_g0"
+    argv = ["--task", "push", "--data", data, "--out", root / "run", "--config", "tiny"]
+    argv += ["--steps", "20", "--export", root / "policy", "--no-progress"]
+    assert train.main([str(a) for a in argv]) == 0
+    return root / "policy"

@@ -17,12 +17,10 @@ import numpy as np
 import pytest
 
 from benchmarks import plot_trajectory as pt
-from benchmarks import train
 from dpadapt_jax.projection import ProjectionSettings
 from envs.tasks.outcomes import OUTCOMES
 
 REPO = Path(__file__).resolve().parents[1]
-PUSH_DATA = REPO / "results" / "datasets" / "push_g0"
 MAX_STEPS = 8
 METHODS = ("dp", "dp_ap")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -36,12 +34,8 @@ def run_main(argv):
 
 
 @pytest.fixture(scope="module")
-def policy(tmp_path_factory):
-    root = tmp_path_factory.mktemp("policy")
-    argv = ["--task", "push", "--data", PUSH_DATA, "--out", root / "run", "--config", "tiny"]
-    argv += ["--steps", "20", "--export", root / "policy", "--no-progress"]
-    assert train.main([str(a) for a in argv]) == 0
-    return root / "policy"
+def policy(tiny_push_policy):
+    return tiny_push_policy
 
 
 @pytest.fixture(scope="module")

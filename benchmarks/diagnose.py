@@ -234,6 +234,7 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = None if argv is None else [str(a) for a in argv]
     args = _parser().parse_args(argv)
     try:
         plan = validate(args)
@@ -274,7 +275,11 @@ def main(argv: list[str] | None = None) -> int:
             f"track {_mm(row['track_mean'])}/{_mm(row['track_max'])}"
             + ("" if outcome == "success" else f" contacts {_pairs(row['contacts'])}")
         )
+    from benchmarks.projection_bench import _git_sha
+
     doc = {
+        "command": "python -m benchmarks.diagnose " + " ".join(argv or sys.argv[1:]),
+        "git_sha": (_git_sha() or "unknown")[:12],
         "task": args.task,
         "robot": args.robot,
         "gripper": args.gripper,

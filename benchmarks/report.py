@@ -156,8 +156,33 @@ def _groups(rows: Sequence[dict]) -> dict[tuple, list[dict]]:
     return groups
 
 
+def _entry(r: dict | None, n_format: str = " (n={})") -> str:
+    if r is None:
+        return ""
+    rate, low, high = (100 * float(r[f]) for f in ("success_rate", "ci_low", "ci_high"))
+    return f"{rate:.0f} [{low:.0f}, {high:.0f}]" + n_format.format(r["episodes"])
+
+
+def _grid_tables(group: Sequence[dict], methods: list[str]) -> list[str]:
+    """Per method a matrix: max_opening rows (widest first) x tcp_offset columns."""
+    ds = sorted({float(r["tcp_offset"]) for r in group})
+    ws = sorted({float(r["max_opening"]) for r in group}, reverse=True)
+    cells = {(r["method"], float(r["tcp_offset"]), float(r["max_opening"])): r for r in group}
+    out = []
+    for m in methods:
+        out.append(f"#### {m}: rows max_opening (cm), columns tcp_offset d (cm)\n")
+        out.append("| w \\ d | " + " | ".join(f"{d * 100:.0f}" for d in ds) + " |")
+        out.append("|---|" + "---|" * len(ds))
+        for w in ws:
+            entries = [_entry(cells.get((m, d, w)), " n={}") for d in ds]
+            out.append(f"| {w * 100:.1f} | " + " | ".join(entries) + " |")
+        out.append("")
+    return out
+
+
 def markdown(rows: Sequence[dict]) -> str:
-    """Success rates (%) with Wilson intervals: one table per scene, methods x grippers."""
+    """Success rates (%) with Wilson intervals: one table per scene, methods x grippers (a
+    gripper grid: one tcp_offset x max_opening matrix per method)."""
     out = []
     for (task, robot, obj, platform), group in _groups(rows).items():
         grippers = _ordered(r["gripper"] for r in group)
@@ -165,23 +190,20 @@ def markdown(rows: Sequence[dict]) -> str:
         cells = {(r["method"], r["gripper"]): r for r in group}
         where = f", platform {float(platform):.2f} m" if platform else ""
         out.append(f"### {task}, {robot}, {obj}{where}\n")
-        out.append("| method | " + " | ".join(grippers) + " |")
-        out.append("|---|" + "---|" * len(grippers))
-        for m in methods:
-            entries = []
-            for g in grippers:
-                r = cells.get((m, g))
-                if r is None:
-                    entries.append("")
-                    continue
-                rate, low, high = (100 * float(r[f]) for f in ("success_rate", "ci_low", "ci_high"))
-                entries.append(f"{rate:.0f} [{low:.0f}, {high:.0f}] (n={r['episodes']})")
-            out.append(f"| {m} | " + " | ".join(entries) + " |")
+        if _is_grid(group):
+            out.extend(_grid_tables(group, methods))
+        else:
+            out.append("| method | " + " | ".join(grippers) + " |")
+            out.append("|---|" + "---|" * len(grippers))
+            for m in methods:
+                entries = [_entry(cells.get((m, g))) for g in grippers]
+                out.append(f"| {m} | " + " | ".join(entries) + " |")
         episodes = sum(int(r["episodes"]) for r in group)
         device = _ordered(r["device"] for r in group)
+        shas = _ordered(r["git_sha"] for r in group)
         out.append(
             f"\nSuccess % [Wilson 95%]; {episodes} episodes; seed {group[0]['seed']}; "
-            f"device {', '.join(device)}; git {group[0]['git_sha']}.\n"
+            f"device {', '.join(device)}; git {', '.join(shas)}.\n"
         )
         failures = []
         for m in methods:
@@ -219,8 +241,12 @@ def plot(rows: Sequence[dict], path: str | os.PathLike) -> None:
         methods = _ordered(r["method"] for r in group)
         ds = sorted({float(r["tcp_offset"]) for r in group})
         ws = sorted({float(r["max_opening"]) for r in group})
-        fig, axes = plt.subplots(
-            1, len(methods), figsize=(3.2 * len(methods) + 1, 3.6), squeeze=False
+        fig, axes = plt.subplots(  # constrained: the shared colour bar gets its own room
+            1,
+            len(methods),
+            figsize=(3.2 * len(methods) + 1, 3.6),
+            squeeze=False,
+            layout="constrained",
         )
         for ax, m in zip(axes[0], methods, strict=True):
             img = np.full((len(ws), len(ds)), np.nan)
@@ -262,7 +288,7 @@ def plot(rows: Sequence[dict], path: str | os.PathLike) -> None:
             where = f", platform {float(platform):.2f} m" if platform else ""
             ax.set_title(f"{task}, {robot}, {obj}{where}")
             ax.legend(fontsize=7, ncol=min(len(methods), 5), loc="upper right")
-    fig.tight_layout()
+        fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120)
     plt.close(fig)

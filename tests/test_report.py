@@ -1,0 +1,53 @@
+"""benchmarks.report on constructed rows: the catalogue table and the grid matrices."""
+
+import pytest
+
+from benchmarks import report
+
+
+def row(method, gripper, d, w, successes, n=10, sha="abc", device="cpu"):
+    low, high = report.wilson(successes, n)
+    return {
+        "task": "pick_place", "robot": "franka", "object": "block", "platform_h": "0.0900",
+        "gripper": gripper, "tcp_offset": f"{d:.4f}", "max_opening": f"{w:.4f}",
+        "method": method, "episodes": str(n), "successes": str(successes),
+        "success_rate": f"{successes / n:.4f}", "ci_low": f"{low:.4f}", "ci_high": f"{high:.4f}",
+        "missed_grasp": str(n - successes), "collision": "0", "drop": "0", "spill": "0",
+        "timeout": "0", "sim_error": "0", "qp_max_violation": "", "seed": "0",
+        "checkpoint": "p@1", "git_sha": sha, "jax_version": "0", "device": device,
+        "wall_s": "1.0",
+    }  # fmt: skip
+
+
+def test_catalogue_table_is_methods_by_grippers():
+    rows = [row("dp", "G0", 0.1034, 0.08, 9), row("dp", "G1", 0.2134, 0.08, 0)]
+    rows.append(row("dp_ap", "G0", 0.1034, 0.08, 10, sha="def", device="gpu"))
+    md = report.markdown(rows)
+    assert "| method | G0 | G1 |" in md
+    assert "| dp | 90 [60, 98] (n=10) | 0 [0, 28] (n=10) |" in md
+    assert "| dp_ap | 100 [72, 100] (n=10) |  |" in md
+    assert "device cpu, gpu; git abc, def." in md  # every device and commit is named
+    assert "dp/G1: missed_grasp 10" in md
+
+
+def test_grid_gets_one_matrix_per_method_widest_opening_first():
+    grid = [(d, w) for d in (0.06, 0.08, 0.10) for w in (0.06, 0.12)]
+    rows = [row(m, f"d{d:.3f}_w{w:.3f}", d, w, k % 11) for m in ("dp", "dp_ap")
+            for k, (d, w) in enumerate(grid)]  # fmt: skip
+    md = report.markdown(rows)
+    assert md.count("rows max_opening (cm), columns tcp_offset d (cm)") == 2
+    lines = md.splitlines()
+    head = lines.index("| w \\ d | 6 | 8 | 10 |")
+    # w = 12 cm first: grid indices 1, 3, 5 -> 1, 3, 5 successes of 10
+    assert lines[head + 2] == "| 12.0 | 10 [2, 40] n=10 | 30 [11, 60] n=10 | 50 [24, 76] n=10 |"
+    assert lines[head + 3].startswith("| 6.0 | 0 [0, 28] n=10 | 20 [6, 51] n=10 |")
+
+
+@pytest.mark.parametrize("grid", [False, True])
+def test_plot_writes_a_png(grid, tmp_path):
+    if grid:
+        rows = [row("dp", f"d{d}_w0.08", d, 0.08, 5) for d in (0.06, 0.1)]
+    else:
+        rows = [row("dp", "G0", 0.1034, 0.08, 5)]
+    report.plot(rows, tmp_path / "p.png")
+    assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"

@@ -65,7 +65,13 @@ def test_an_episode_that_never_closes_is_measured_over_its_length():
 def test_summary_splits_successes_from_failures():
     rows = [
         {"episode": 0, "outcome": "success", "steps": 5, "close_step": 2, "track_mean": 0.001},
-        {"episode": 1, "outcome": "missed_grasp", "steps": 4, "close_step": None, "track_mean": 0.003},
+        {
+            "episode": 1,
+            "outcome": "missed_grasp",
+            "steps": 4,
+            "close_step": None,
+            "track_mean": 0.003,
+        },
         {"episode": 2, "outcome": "success", "steps": 5, "close_step": 3, "track_mean": 0.002},
     ]
     summary = diagnose.summarize(rows)

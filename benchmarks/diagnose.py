@@ -275,11 +275,14 @@ def main(argv: list[str] | None = None) -> int:
             f"track {_mm(row['track_mean'])}/{_mm(row['track_max'])}"
             + ("" if outcome == "success" else f" contacts {_pairs(row['contacts'])}")
         )
+    import jax
+
     from benchmarks.projection_bench import _git_sha
 
     doc = {
         "command": "python -m benchmarks.diagnose " + " ".join(argv or sys.argv[1:]),
         "git_sha": (_git_sha() or "unknown")[:12],
+        "device": jax.devices()[0].device_kind,
         "task": args.task,
         "robot": args.robot,
         "gripper": args.gripper,

@@ -37,6 +37,7 @@ import json
 import sys
 from pathlib import Path
 
+from benchmarks import report
 from benchmarks._cli import OneLineParser, check_output_file, check_scene, fail
 
 PROG = "benchmarks.diagnose"
@@ -169,8 +170,8 @@ def episode_measures(
     closing = np.nonzero(actions[:length, ACT_WIDTH] < width)[0]
     close = int(closing[0]) if closing.size else None
     end = close if close is not None else length  # the approach: steps before closing
-    window = slice(0, max(end, 1))
-    lag = np.linalg.norm(target[window] - flange[1 : end + 1 if end else 2], axis=1)
+    n = max(end, 1)  # at least the first step
+    lag = np.linalg.norm(target[:n] - flange[1 : n + 1], axis=1)
     row = {
         "close_step": close,
         "close_flange_z": None,
@@ -179,10 +180,8 @@ def episode_measures(
         "max_object_shift_before_lift": float(shift[: max(lift, 1)].max()),
         "track_mean": float(lag.mean()),
         "track_max": float(lag.max()),
-        "command_speed": float(np.linalg.norm(actions[window, ACT_TRANSLATION], axis=1).mean()),
-        "flange_speed": float(
-            np.linalg.norm(np.diff(flange[: max(end, 1) + 1], axis=0), axis=1).mean()
-        ),
+        "command_speed": float(np.linalg.norm(actions[:n, ACT_TRANSLATION], axis=1).mean()),
+        "flange_speed": float(np.linalg.norm(np.diff(flange[: n + 1], axis=0), axis=1).mean()),
     }
     if close is not None:
         row["close_flange_z"] = float(flange[close, 2])
@@ -215,8 +214,11 @@ def failure_contacts(model, qpos) -> list[dict]:
 def summarize(rows: list[dict]) -> dict:
     import numpy as np
 
-    keys = [k for k, v in rows[0].items() if isinstance(v, float) or k.startswith("close_")]
-    keys = [k for k in keys if k not in ("outcome", "steps", "episode", "close_step")]
+    keys = [  # the measures of `episode_measures` but the closing step itself
+        k
+        for k, v in rows[0].items()
+        if k != "close_step" and (isinstance(v, float) or k.startswith("close_"))
+    ]
 
     def means(group):
         out = {"episodes": len(group)}
@@ -299,10 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         "summary": summarize(rows),
         "rows": rows,
     }
-    plan["out"].parent.mkdir(parents=True, exist_ok=True)
-    tmp = plan["out"].with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    tmp.replace(plan["out"])
+    report.write_atomic(plan["out"], json.dumps(doc, indent=1) + "\n")
     if plan["npz"] is not None:
         plan["npz"].parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(

@@ -303,6 +303,8 @@ def _program(env, config, n_chunks, layout, settings, record_z, record_full):
         )
         done = final.metrics.done_step
 
+        qpos, executed, target = full if record_full else (None, None, None)
+
         def steps(x):  # [n_chunks, Ta, ...] -> [T, ...]
             return x.reshape(n_steps, *x.shape[2:]) if record_full else None
 
@@ -313,9 +315,9 @@ def _program(env, config, n_chunks, layout, settings, record_z, record_full):
             chunks=n_run,
             flange_z=z.reshape(n_steps) if record_z else None,
             obs=steps(obs),
-            qpos=steps(full[0]) if record_full else None,
-            actions=steps(full[1]) if record_full else None,
-            target=steps(full[2]) if record_full else None,
+            qpos=steps(qpos),
+            actions=steps(executed),
+            target=steps(target),
         )
 
     def program(params, normalizer, table, width, rngs, configs, switches, contexts):

@@ -14,6 +14,8 @@ Each variant edits the scene's MJCF (Franka + G0) and nothing else:
 - ``object_only``: only the object's contacts with the surfaces (no gripper contacts:
   near the floor of the rest of the step; MJX 3.17's solver does not trace with none).
 
+Variants combine with ``+``: ``edge_pad_surface+iter3`` applies both edits.
+
 A variant runs ``steps`` physics steps of ``B`` copies of the home keyframe (the object at
 rest on the table) in one compiled ``lax.scan`` of a vmapped ``mjx.step``, the model closed
 over. Compile and steady-state time are separate (``block_until_ready``; best of
@@ -36,7 +38,12 @@ VARIANTS = ("base", "pyramidal", "iter3", "edge_pad_surface", "no_pad_surface", 
 
 
 def variant_mjcf(xml: str, variant: str) -> str:
-    """The scene text with one variant applied (see the module docstring)."""
+    """The scene text with one variant applied (see the module docstring); ``a+b`` applies
+    ``a`` and then ``b`` (e.g. ``edge_pad_surface+iter3``)."""
+    if "+" in variant:
+        for part in variant.split("+"):
+            xml = variant_mjcf(xml, part)
+        return xml
     if variant == "base":
         return xml
     if variant == "pyramidal":
@@ -129,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     if not batches or not all(1 <= b <= 1_000_000 for b in batches):
         p.error(f"--batch {args.batch!r}: integers in [1, 1e6]")
     variants = [v for v in args.variants.split(",") if v]
-    bad = [v for v in variants if v not in VARIANTS]
+    bad = [v for v in variants if not all(part in VARIANTS for part in v.split("+"))]
     if bad or not variants:
         p.error(f"unknown --variants {bad or variants}; known: {', '.join(VARIANTS)}")
     for name, value, low, high in (

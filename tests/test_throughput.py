@@ -185,10 +185,18 @@ def test_physics_profile_variants_change_what_they_say(tmp_path, capsys):
     assert {"edge_left", "table"} in names and {"pad_left", "table"} not in names
     assert {"pad_left", "block_geom"} in names  # the object still meets the pad boxes
     assert models["object_only"].npair == 2  # block on table and platform
+    both = mujoco.MjModel.from_xml_string(pp.variant_mjcf(xml, "edge_pad_surface+iter3"))
+    assert both.opt.iterations == 3 and both.npair == 11
+    assert (both.pair_geom1 == edge.pair_geom1).all()
     with pytest.raises(ValueError, match="unknown variant 'fast'"):
         pp.variant_mjcf(xml, "fast")
     out = tmp_path / "p.json"
-    for argv in (["--variants", "fast"], ["--batch", "0"], ["--steps", "0"]):
+    for argv in (
+        ["--variants", "fast"],
+        ["--variants", "iter3+fast"],
+        ["--batch", "0"],
+        ["--steps", "0"],
+    ):
         with pytest.raises(SystemExit) as exit_:
             pp.main([*argv, "--out", str(out)])
         assert exit_.value.code == 2

@@ -139,6 +139,14 @@ def main(argv: list[str] | None = None) -> int:
     bad = [v for v in variants if not all(part in VARIANTS for part in v.split("+"))]
     if bad or not variants:
         p.error(f"unknown --variants {bad or variants}; known: {', '.join(VARIANTS)}")
+    from envs.scene import scene_mjcf
+
+    xml = scene_mjcf("franka", "G0", args.task)
+    for variant in variants:  # e.g. "iter3+iter3": the second edit finds nothing to change
+        try:
+            variant_mjcf(xml, variant)
+        except ValueError as err:
+            p.error(f"--variants {variant!r} on --task {args.task}: {err}")
     for name, value, low, high in (
         ("steps", args.steps, 1, 100_000),
         ("repeats", args.repeats, 1, 100),

@@ -194,6 +194,7 @@ def test_physics_profile_variants_change_what_they_say(tmp_path, capsys):
     for argv in (
         ["--variants", "fast"],
         ["--variants", "iter3+fast"],
+        ["--variants", "iter3+iter3"],
         ["--batch", "0"],
         ["--steps", "0"],
     ):

@@ -27,6 +27,7 @@ import tempfile
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+ORACLE_VALID = 0.5  # an oracle success rate below this marks a gripper column as invalid
 OUTCOME_FIELDS = ("missed_grasp", "collision", "drop", "spill", "timeout", "sim_error")
 KEY_FIELDS = (
     "task",
@@ -217,6 +218,18 @@ def markdown(rows: Sequence[dict]) -> str:
                     failures.append(f"{m}/{g}: {top} {counts[top]}")
         if failures:
             out.append("Dominant failure per cell: " + "; ".join(failures) + ".\n")
+        broken = [
+            g
+            for g in grippers
+            if (r := cells.get(("oracle", g))) is not None
+            and float(r["success_rate"]) < ORACLE_VALID
+        ]
+        if broken:
+            out.append(
+                f"**The scripted expert (oracle) succeeds in under {ORACLE_VALID:.0%} of "
+                f"episodes on {', '.join(broken)}: there the scene itself fails, and those "
+                "columns do not measure the methods.**\n"
+            )
     return "\n".join(out)
 
 

@@ -30,6 +30,17 @@ def test_catalogue_table_is_methods_by_grippers():
     assert "dp/G1: missed_grasp 10" in md
 
 
+def test_columns_where_the_oracle_fails_are_flagged():
+    rows = [row("dp", g, 0.15, 0.085, 3) for g in ("G5", "G6")]
+    rows += [row("oracle", "G5", 0.15, 0.085, 10), row("oracle", "G6", 0.23, 0.155, 4)]
+    md = report.markdown(rows)
+    assert "oracle) succeeds in under 50% of episodes on G6:" in md
+    assert "G5:" not in md.split("oracle) succeeds")[1]
+    # No flag when the oracle succeeds everywhere, or when there is no oracle row.
+    assert "scripted expert" not in report.markdown(rows[:3])
+    assert "scripted expert" not in report.markdown(rows[:2])
+
+
 def test_grid_gets_one_matrix_per_method_widest_opening_first():
     grid = [(d, w) for d in (0.06, 0.08, 0.10) for w in (0.06, 0.12)]
     rows = [row(m, f"d{d:.3f}_w{w:.3f}", d, w, k % 11) for m in ("dp", "dp_ap")

@@ -20,16 +20,26 @@ steps in their episodes:
 - ``far_pairs``: the commonest (step bucket, neighbour's step bucket) look-alikes, with
   their median action difference.
 
-It reads the demonstrations only, not a policy; a low ``far_fraction`` says the
-observations separate the phases on the demonstrations' own distribution, not that they
-do in the states a policy drifts into. Bad input prints one line on stderr and exits with
-code 2, writing nothing. The JSON is written atomically.
+A low ``far_fraction`` says the observations separate the phases on the demonstrations'
+own distribution, not that they do in the states a policy drifts into. For those,
+``--rollouts NPZ`` (the traces of ``python -m benchmarks.diagnose ... --npz NPZ``: obs
+[N, T, Do], outcome [N], length [N]) matches every window of every rollout step (up to its
+deciding step) to its nearest demonstration window at any step, and reports per episode
+its outcome, the demonstration step each of its steps looks like (``matched_step``), how
+far from the rollout's own step it is, and the first step at which the match lies more
+than ``--far`` steps away (``first_far_step``). The observations are normalized with the
+demonstrations' limits, as the policy normalizes them; a rollout of an adapted method
+records observations in the robot's frame, so this is meant for unadapted ones (``dp``).
+
+Bad input prints one line on stderr and exits with code 2, writing nothing. The JSON is
+written atomically.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -49,17 +59,25 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--action-steps", type=int, default=8, help="Ta, actions compared")
     p.add_argument("--far", type=int, default=20, help="step gap that counts as another phase")
     p.add_argument("--report-every", type=int, default=4, help="steps between table rows")
+    p.add_argument("--rollouts", default=None, help="diagnose --npz traces to match to the data")
     p.add_argument("--out", default=None, help="JSON to write (default: print only)")
     return p
 
 
-def _scale(x: np.ndarray) -> np.ndarray:
-    """Min/max to [-1, 1] per dimension; constant dimensions to 0 (as the policy normalizer)."""
-    lo, hi = x.min(axis=0), x.max(axis=0)
+def _scale(x: np.ndarray, like: np.ndarray | None = None) -> np.ndarray:
+    """Min/max of ``like`` (default ``x``) to [-1, 1] per dimension; constant dimensions to
+    0 (as the policy normalizer)."""
+    ref = x if like is None else like
+    lo, hi = ref.min(axis=0), ref.max(axis=0)
     span = hi - lo
     constant = span < 1e-6
     z = 2.0 * (x - lo) / np.where(constant, 1.0, span) - 1.0
     return np.where(constant, 0.0, z)
+
+
+def _past(steps: np.ndarray, to: int) -> np.ndarray:
+    """[S, To] indices of the To observations ending at each step (clipped at 0)."""
+    return np.clip(steps[:, None] + np.arange(-to + 1, 1)[None, :], 0, None)
 
 
 def windows(
@@ -77,7 +95,7 @@ def windows(
         steps = np.arange(int(end - first) - ta + 1)
         if steps.size == 0:
             continue
-        past = np.clip(steps[:, None] + np.arange(-to + 1, 1)[None, :], 0, None) + first
+        past = _past(steps, to) + first
         ahead = steps[:, None] + np.arange(ta)[None, :] + first
         w.append(z[past].reshape(steps.size, -1))
         a.append(za[ahead].reshape(steps.size, -1))
@@ -88,18 +106,78 @@ def windows(
     return np.concatenate(w), np.concatenate(a), np.concatenate(e), np.concatenate(s)
 
 
-def nearest_other_episode(w: np.ndarray, episode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(index [W], squared distance [W]) of each window's nearest window in another episode."""
+def nearest(
+    queries: np.ndarray,
+    w: np.ndarray,
+    query_episode: np.ndarray | None = None,
+    episode: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(index [Q], squared distance [Q]) of each query's nearest row of ``w``; with episode
+    labels, rows of the query's own episode are excluded."""
     sq = (w * w).sum(axis=1)
-    index = np.empty(len(w), dtype=np.int64)
-    dist = np.empty(len(w))
-    for lo in range(0, len(w), CHUNK):
-        block = w[lo : lo + CHUNK]
-        d = sq[lo : lo + CHUNK, None] + sq[None, :] - 2.0 * block @ w.T
-        d[episode[lo : lo + CHUNK, None] == episode[None, :]] = np.inf
+    index = np.empty(len(queries), dtype=np.int64)
+    dist = np.empty(len(queries))
+    for lo in range(0, len(queries), CHUNK):
+        block = queries[lo : lo + CHUNK]
+        d = (block * block).sum(axis=1)[:, None] + sq[None, :] - 2.0 * block @ w.T
+        if episode is not None:
+            d[query_episode[lo : lo + CHUNK, None] == episode[None, :]] = np.inf
         index[lo : lo + CHUNK] = d.argmin(axis=1)
         dist[lo : lo + CHUNK] = np.maximum(d.min(axis=1), 0.0)
     return index, dist
+
+
+def nearest_other_episode(w: np.ndarray, episode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(index [W], squared distance [W]) of each window's nearest window in another episode."""
+    return nearest(w, w, episode, episode)
+
+
+def rollout_phases(
+    obs: np.ndarray,
+    episode_ends: np.ndarray,
+    rollout_obs: np.ndarray,
+    lengths: np.ndarray,
+    outcomes: np.ndarray,
+    to: int = 2,
+    far: int = 20,
+) -> list[dict]:
+    """Per rollout episode: the demonstration step its every window looks like (see the
+    module docstring). ``rollout_obs`` [N, T, Do]; ``lengths`` / ``outcomes`` [N]."""
+    from envs.tasks.outcomes import OUTCOMES
+
+    if rollout_obs.ndim != 3 or rollout_obs.shape[2] != obs.shape[1]:
+        raise ValueError(
+            f"rollout obs have shape {rollout_obs.shape}, expected [N, T, {obs.shape[1]}]"
+        )
+    demo = _scale(obs.astype(np.float64))
+    starts = np.concatenate([[0], episode_ends[:-1]]).astype(np.int64)
+    rows, steps = [], []
+    for first, end in zip(starts, episode_ends, strict=True):
+        t = np.arange(int(end - first))
+        rows.append(demo[_past(t, to) + first].reshape(t.size, -1))
+        steps.append(t)
+    demo_w, demo_step = np.concatenate(rows), np.concatenate(steps)
+    out = []
+    for i in range(rollout_obs.shape[0]):
+        n = int(min(max(lengths[i], 1), rollout_obs.shape[1]))
+        z = _scale(rollout_obs[i, :n].astype(np.float64), like=obs.astype(np.float64))
+        t = np.arange(n)
+        index, sq = nearest(z[_past(t, to)].reshape(n, -1), demo_w)
+        matched = demo_step[index]
+        far_steps = np.flatnonzero(np.abs(matched - t) > far)
+        code = int(outcomes[i])
+        out.append(
+            {
+                "episode": i,
+                "outcome": OUTCOMES[code] if 0 <= code < len(OUTCOMES) else str(code),
+                "length": n,
+                "far_fraction": float(far_steps.size / n),
+                "first_far_step": int(far_steps[0]) if far_steps.size else None,
+                "median_obs_distance": float(np.median(np.sqrt(sq / demo_w.shape[1]))),
+                "matched_step": [int(x) for x in matched],
+            }
+        )
+    return out
 
 
 def analyse(
@@ -158,6 +236,18 @@ def analyse(
     }
 
 
+def _load_rollouts(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(obs [N, T, Do], length [N], outcome [N]) of a diagnose ``--npz`` file."""
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            missing = [k for k in ("obs", "length", "outcome") if k not in npz.files]
+            if missing:
+                raise ValueError(f"--rollouts {path!r} lacks arrays {missing}")
+            return npz["obs"], npz["length"], npz["outcome"]
+    except (OSError, EOFError, zipfile.BadZipFile) as err:
+        raise ValueError(f"--rollouts {path!r} is not readable ({err})") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from dpadapt_jax.data import load_dataset
@@ -174,6 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.out:
             check_output_file("--out", Path(args.out))
         data = load_dataset(args.data)
+        traces = _load_rollouts(args.rollouts) if args.rollouts else None
         record = analyse(
             data.obs,
             data.action,
@@ -183,6 +274,11 @@ def main(argv: list[str] | None = None) -> int:
             args.far,
             args.report_every,
         )
+        if traces is not None:
+            record["rollouts"] = str(args.rollouts)
+            record["rollout_episodes"] = rollout_phases(
+                data.obs, data.episode_ends, *traces, to=args.obs_steps, far=args.far
+            )
     except ValueError as err:
         fail(f"{PROG}: {err}")
     record = {
@@ -205,6 +301,11 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"  t={row['step']:4d}  far {100 * row['far_fraction']:5.1f}%  "
             f"gap {row['median_step_gap']:5.1f}  obs {row['median_obs_distance']:.4f}"
+        )
+    for ep in record.get("rollout_episodes", []):
+        print(
+            f"  rollout {ep['episode']:3d} {ep['outcome']:>12s} at {ep['length']:4d}: "
+            f"far {100 * ep['far_fraction']:5.1f}%, first far step {ep['first_far_step']}"
         )
     if args.out:
         _write_atomic(args.out, record)

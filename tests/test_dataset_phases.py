@@ -108,3 +108,40 @@ def test_missing_dataset_is_a_clear_error(tmp_path, capsys):
         dataset_phases.main(["--data", str(tmp_path / "nope")])
     assert err.value.code == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_rollout_that_repeats_its_first_leg_is_matched_to_the_demos_first_leg():
+    obs, act, ends = _out_and_back()
+    demo = obs[:LENGTH]
+    again = np.concatenate([demo, demo[:20]])  # out, back, then out again
+    rollout = np.stack([np.concatenate([demo, demo[-1:].repeat(20, 0)]), again])
+    rows = dataset_phases.rollout_phases(
+        obs, ends, rollout, np.array([LENGTH, LENGTH + 20]), np.array([5, 4]), to=2, far=10
+    )
+    replay, repeat = rows
+    assert replay["outcome"] == "timeout" and replay["length"] == LENGTH
+    assert replay["far_fraction"] == 0.0 and replay["first_far_step"] is None
+    assert replay["matched_step"][:LENGTH] == list(range(LENGTH))
+    # The second out-leg (steps 40-59) looks like demonstration steps 0-19.
+    assert repeat["outcome"] == "spill"
+    assert repeat["first_far_step"] == LENGTH
+    assert repeat["matched_step"][LENGTH + 5 : LENGTH + 20] == list(range(5, 20))
+
+
+def test_cli_matches_rollouts_and_rejects_a_bad_trace_file(tmp_path, capsys):
+    obs, act, ends = _out_and_back()
+    save_dataset(tmp_path / "data", obs, act, ends, _meta())
+    traces = tmp_path / "traces.npz"
+    np.savez(traces, obs=obs[None, :LENGTH], length=np.array([LENGTH]), outcome=np.array([0]))
+    out = tmp_path / "phases.json"
+    args = ["--data", str(tmp_path / "data"), "--far", "10", "--out", str(out)]
+    assert dataset_phases.main([*args, "--rollouts", str(traces)]) == 0
+    (episode,) = json.loads(out.read_text())["rollout_episodes"]
+    assert episode["outcome"] == "success" and episode["far_fraction"] == 0.0
+    out.unlink()
+    np.savez(traces, obs=obs[None, :LENGTH])
+    with pytest.raises(SystemExit) as err:
+        dataset_phases.main([*args, "--rollouts", str(traces)])
+    assert err.value.code == 2
+    assert "lacks arrays ['length', 'outcome']" in capsys.readouterr().err
+    assert not out.exists()

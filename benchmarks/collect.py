@@ -1,15 +1,18 @@
 """Collect scripted-expert demonstrations into a dataset directory.
 
     python -m benchmarks.collect --task T --robot R --gripper G --episodes N --out DIR \
-        [--seed S] [--keep-failures] [--batch-size B] [--option KEY=VALUE ...] [--no-progress]
+        [--seed S] [--keep-failures] [--tail N] [--batch-size B] [--option KEY=VALUE ...] \
+        [--no-progress]
 
 Runs N expert episodes as batches of one compiled program, keeps the successful ones (all
-with --keep-failures), and writes ``dataset.npz`` + ``meta.json`` with
-`dpadapt_jax.data.save_dataset`. ``--option`` overrides a field of the task's config (e.g.
-``--option object=banana``, ``--option platform_h=0.22``). Every argument is checked before
-anything is compiled or written; a problem prints one line to stderr and exits with code 2.
-The last lines printed are ``success_rate=<float> episodes=<n>`` and one ``<outcome>=<count>``
-per outcome.
+with --keep-failures), each up to its deciding step or, with ``--tail N``, N steps past it
+(the physics runs on and the expert holds its last pose: demonstrations of what follows
+success, such as the retreat after a release; at most ``max_steps``), and writes
+``dataset.npz`` + ``meta.json`` with `dpadapt_jax.data.save_dataset`. ``--option`` overrides
+a field of the task's config (e.g. ``--option object=banana``, ``--option
+platform_h=0.22``). Every argument is checked before anything is compiled or written; a
+problem prints one line to stderr and exits with code 2. The last lines printed are
+``success_rate=<float> episodes=<n>`` and one ``<outcome>=<count>`` per outcome.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, help="dataset directory (must not hold files)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--keep-failures", action="store_true", help="keep failed episodes too")
+    parser.add_argument("--tail", type=int, default=0, help="steps kept past the deciding step")
     parser.add_argument(
         "--batch-size",
         type=int,
@@ -90,6 +94,8 @@ def validate(args: argparse.Namespace):
     if args.batch_size is not None and args.batch_size < 1:
         raise ValueError(f"--batch-size={args.batch_size} is out of range: allowed >= 1")
     config = make_config(args.task, **_parse_options(args.option))
+    if not 0 <= args.tail <= config.max_steps:
+        raise ValueError(f"--tail={args.tail} is out of range: allowed [0, {config.max_steps}]")
     _writable_target(Path(args.out))
     return config
 
@@ -140,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         batch_size=batch_size,
         keep_failures=args.keep_failures,
         progress=not args.no_progress,
+        tail=args.tail,
     )
     kept = int(result.kept.sum())
     if result.obs.shape[0] > 0:
@@ -153,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
             "episodes_run": args.episodes,
             "episodes_kept": kept,
             "keep_failures": bool(args.keep_failures),
+            "tail": args.tail,
             "success_rate": result.success_rate,
             "outcomes": result.counts,
             "kept_outcomes": [OUTCOMES[int(c)] for c in result.outcomes[result.kept]],

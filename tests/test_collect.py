@@ -50,6 +50,8 @@ BAD_INPUT = {
     "missing argument": ({"--robot": None}, "the following arguments are required: --robot"),
     "bad option": ({"--option": "platform_h=0.2"}, "unknown push option(s) ['platform_h']"),
     "bad option value": ({"--option": "push_distance=2"}, "push_distance=2 is out of range"),
+    "tail past max_steps": ({"--tail": 41}, "--tail=41 is out of range: allowed [0, 40]"),
+    "negative tail": ({"--tail": -1}, "--tail=-1 is out of range"),
 }
 
 
@@ -130,6 +132,28 @@ def test_collect_writes_a_dataset_that_round_trips(collected):
     # Each kept episode ends at its deciding step: every kept one is a success here.
     assert np.all(again.outcomes[again.kept] == oc.SUCCESS)
     np.testing.assert_array_equal(np.diff(np.r_[0, data.episode_ends]), again.lengths[again.kept])
+
+
+def test_tail_keeps_steps_past_the_decision_with_the_physics_running(collected):
+    out, code = collected
+    assert code == 0
+    base = load_dataset(out)
+    env = envs.load("push", robot="franka", gripper="G0")
+    tail = collect_demonstrations(env, EPISODES, seed=7, progress=False, tail=5)
+    # The same episodes are decided at the same steps, and agree up to there ...
+    lengths = tail.lengths[tail.kept]
+    np.testing.assert_array_equal(lengths, np.diff(np.r_[0, base.episode_ends]))
+    kept = np.minimum(lengths + 5, env.max_steps)
+    np.testing.assert_array_equal(np.diff(np.r_[0, tail.episode_ends]), kept)
+    starts, base_starts = np.r_[0, tail.episode_ends[:-1]], np.r_[0, base.episode_ends[:-1]]
+    for first, n, k, base_first in zip(starts, lengths, kept, base_starts, strict=True):
+        np.testing.assert_array_equal(
+            tail.obs[first : first + n], base.obs[base_first : base_first + n]
+        )
+        # ... and after it the state moves on: a frozen episode would repeat its last row.
+        after = tail.obs[first + n : first + k]
+        assert after.shape[0] == k - n > 0
+        assert np.any(after != tail.obs[first + n - 1])
 
 
 def test_collect_prints_the_summary_last(tmp_path, capsys):

@@ -534,8 +534,12 @@ class Task:
         calm = jnp.max(jnp.abs(d.qvel)) < oc.DIVERGENCE_SPEED
         return finite & calm
 
-    def step(self, state: State, action: jax.Array) -> State:
-        """One control step (0.1 s) of one episode; decided episodes stay frozen."""
+    def step(self, state: State, action: jax.Array, freeze: bool = True) -> State:
+        """One control step (0.1 s) of one episode; decided episodes stay frozen.
+
+        With ``freeze=False`` (static) a decided episode's physics runs on; its outcome and
+        metrics stay latched (demonstrations that show what follows the deciding step).
+        """
         m = self.model_at(state.config)
         d = state.data
         ctrl, ctrl_state = control(
@@ -557,7 +561,7 @@ class Task:
         )
         healthy = self._healthy(new_d) & (object_speed < oc.MAX_OBJECT_SPEED)
         frozen = state.done
-        keep_old = frozen | ~healthy
+        keep_old = (frozen & freeze) | ~healthy
         new_d = _select(keep_old, d, new_d)
         ctrl_state = _select(keep_old, state.ctrl, ctrl_state)
 

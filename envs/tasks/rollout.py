@@ -44,17 +44,20 @@ class Rollout:
 
 
 def make_scripted_rollout(
-    env: Task, n_steps: int | None = None
+    env: Task, n_steps: int | None = None, run_on: bool = False
 ) -> Callable[[jax.Array, jax.Array, jax.Array, jax.Array], Rollout]:
     """A jitted ``run(rngs [B, 2], configs [B], replay [B, T, 7], use_replay [B]) -> Rollout``.
 
     Episode b resets with key ``rngs[b]`` on gripper ``configs[b]`` and acts with
     ``replay[b, t]`` where ``use_replay[b]``, else with ``env.expert``. T = ``n_steps``
-    (default ``env.max_steps``). Environments with equal `Task.signature` share the
-    compiled program (a bounded cache of the last `_MAX_PROGRAMS`).
+    (default ``env.max_steps``). With ``run_on`` the physics of a decided episode keeps
+    running (`Task.step` with ``freeze=False``; outcomes stay latched). Environments with
+    equal `Task.signature` share the compiled program (a bounded cache of the last
+    `_MAX_PROGRAMS`).
     """
     n_steps = env.max_steps if n_steps is None else int(n_steps)
-    key = (env.signature, n_steps)
+    run_on = bool(run_on)
+    key = (env.signature, n_steps, run_on)
     if key in _PROGRAMS:
         return _PROGRAMS[key]
 
@@ -63,7 +66,7 @@ def make_scripted_rollout(
 
         def body(s, replayed):
             action = jnp.where(use_replay, replayed, env.expert(s))
-            return env.step(s, action), (s.obs, action)
+            return env.step(s, action, freeze=not run_on), (s.obs, action)
 
         final, (obs, action) = jax.lax.scan(body, state, replay)
         done = final.metrics.done_step
@@ -124,20 +127,25 @@ def collect_demonstrations(
     keep_failures: bool = False,
     progress: bool = True,
     config: int = 0,
+    tail: int = 0,
 ) -> Collection:
     """Runs ``episodes`` expert episodes of gripper ``config`` in batches of ``batch_size``.
 
     Keeps the successful episodes (all, with ``keep_failures``), each trimmed to its
-    deciding step. The last batch is filled up with extra episodes (their own keys) and
-    those are discarded, so one program serves every batch and every requested episode is
-    counted once.
+    deciding step, or with ``tail`` > 0 to ``tail`` steps past it (at most ``max_steps``;
+    the physics runs on after the decision, and the expert holds its path's last pose).
+    ``lengths`` stay the deciding lengths. The last batch is filled up with extra episodes
+    (their own keys) and those are discarded, so one program serves every batch and every
+    requested episode is counted once.
     """
     from tqdm import tqdm
 
     if episodes < 1:
         raise ValueError(f"episodes={episodes!r} is out of range: allowed >= 1")
+    if not 0 <= tail <= env.max_steps:
+        raise ValueError(f"tail={tail!r} is out of range: allowed [0, {env.max_steps}]")
     batch = max(1, min(batch_size, episodes))
-    run = make_scripted_rollout(env)
+    run = make_scripted_rollout(env, run_on=tail > 0)
     replay = jnp.zeros((batch, env.max_steps, ACTION_SIZE), dtype=jnp.float32)
     use_replay = jnp.zeros((batch,), dtype=bool)
     configs = jnp.full((batch,), config, dtype=jnp.int32)
@@ -163,8 +171,9 @@ def collect_demonstrations(
     obs_all, act_all = np.concatenate(obs), np.concatenate(act)
     outcomes_all, lengths_all = np.concatenate(outcomes), np.concatenate(lengths)
     kept = np.ones_like(outcomes_all, dtype=bool) if keep_failures else outcomes_all == oc.SUCCESS
-    obs_k = [obs_all[i, : lengths_all[i]] for i in np.flatnonzero(kept)]
-    act_k = [act_all[i, : lengths_all[i]] for i in np.flatnonzero(kept)]
+    keep_to = np.minimum(lengths_all + tail, env.max_steps)
+    obs_k = [obs_all[i, : keep_to[i]] for i in np.flatnonzero(kept)]
+    act_k = [act_all[i, : keep_to[i]] for i in np.flatnonzero(kept)]
     ends = np.cumsum([len(o) for o in obs_k]).astype(np.int64)
     do = env.observation_size
     return Collection(

@@ -64,20 +64,29 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _scale(x: np.ndarray, like: np.ndarray | None = None) -> np.ndarray:
-    """Min/max of ``like`` (default ``x``) to [-1, 1] per dimension; constant dimensions to
-    0 (as the policy normalizer)."""
-    ref = x if like is None else like
-    lo, hi = ref.min(axis=0), ref.max(axis=0)
-    span = hi - lo
-    constant = span < 1e-6
-    z = 2.0 * (x - lo) / np.where(constant, 1.0, span) - 1.0
-    return np.where(constant, 0.0, z)
+def _normalized(fit_on: np.ndarray, *arrays: np.ndarray) -> list[np.ndarray]:
+    """``arrays`` normalized with the limits of ``fit_on`` by the policy's own normalizer
+    (`dpadapt_jax.normalizer`: min/max to [-1, 1], constant dimensions to 0), as float64."""
+    from dpadapt_jax import normalizer
+
+    norm = normalizer.fit(fit_on)
+    return [np.asarray(normalizer.normalize(norm, x), dtype=np.float64) for x in arrays]
 
 
-def _past(steps: np.ndarray, to: int) -> np.ndarray:
-    """[S, To] indices of the To observations ending at each step (clipped at 0)."""
-    return np.clip(steps[:, None] + np.arange(-to + 1, 1)[None, :], 0, None)
+def _window_rows(episode_ends: np.ndarray, to: int, ta: int):
+    """(indices [W, To+Ta-1], episode [W], step [W]) of the training windows whose To
+    observations end at each step t with Ta actions from t (`window_indices`, edge-padded
+    at the episode start); ``ta`` = 1 gives a window for every step."""
+    from dpadapt_jax.data import window_indices
+
+    try:
+        idx = window_indices(episode_ends, to + ta - 1, to - 1, 0)
+    except ValueError:
+        raise ValueError(f"no episode has {ta} actions (--action-steps)") from None
+    now = idx[:, to - 1].astype(np.int64)
+    episode = np.searchsorted(episode_ends, now, side="right")
+    starts = np.concatenate([[0], episode_ends[:-1]]).astype(np.int64)
+    return idx, episode, now - starts[episode]
 
 
 def windows(
@@ -88,22 +97,11 @@ def windows(
     Window (e, t) holds the observations of steps t-To+1 .. t (clipped at 0) and the actions
     of steps t .. t+Ta-1; t runs over the steps with Ta actions left in the episode.
     """
-    z, za = _scale(obs.astype(np.float64)), _scale(action.astype(np.float64))
-    starts = np.concatenate([[0], episode_ends[:-1]]).astype(np.int64)
-    w, a, e, s = [], [], [], []
-    for ep, (first, end) in enumerate(zip(starts, episode_ends, strict=True)):
-        steps = np.arange(int(end - first) - ta + 1)
-        if steps.size == 0:
-            continue
-        past = _past(steps, to) + first
-        ahead = steps[:, None] + np.arange(ta)[None, :] + first
-        w.append(z[past].reshape(steps.size, -1))
-        a.append(za[ahead].reshape(steps.size, -1))
-        e.append(np.full(steps.size, ep))
-        s.append(steps)
-    if not w:
-        raise ValueError(f"no episode has {ta} actions (--action-steps)")
-    return np.concatenate(w), np.concatenate(a), np.concatenate(e), np.concatenate(s)
+    z, za = _normalized(obs, obs)[0], _normalized(action, action)[0]
+    idx, episode, step = _window_rows(episode_ends, to, ta)
+    w = z[idx[:, :to]].reshape(len(idx), -1)
+    a = za[idx[:, to - 1 :]].reshape(len(idx), -1)
+    return w, a, episode, step
 
 
 def nearest(
@@ -149,20 +147,15 @@ def rollout_phases(
         raise ValueError(
             f"rollout obs have shape {rollout_obs.shape}, expected [N, T, {obs.shape[1]}]"
         )
-    demo = _scale(obs.astype(np.float64))
-    starts = np.concatenate([[0], episode_ends[:-1]]).astype(np.int64)
-    rows, steps = [], []
-    for first, end in zip(starts, episode_ends, strict=True):
-        t = np.arange(int(end - first))
-        rows.append(demo[_past(t, to) + first].reshape(t.size, -1))
-        steps.append(t)
-    demo_w, demo_step = np.concatenate(rows), np.concatenate(steps)
+    demo, runs = _normalized(obs, obs, rollout_obs)
+    idx, _, demo_step = _window_rows(episode_ends, to, 1)
+    demo_w = demo[idx].reshape(len(idx), -1)
     out = []
-    for i in range(rollout_obs.shape[0]):
+    for i, z in enumerate(runs):
         n = int(min(max(lengths[i], 1), rollout_obs.shape[1]))
-        z = _scale(rollout_obs[i, :n].astype(np.float64), like=obs.astype(np.float64))
         t = np.arange(n)
-        index, sq = nearest(z[_past(t, to)].reshape(n, -1), demo_w)
+        past = np.clip(t[:, None] + np.arange(-to + 1, 1)[None, :], 0, None)
+        index, sq = nearest(z[past].reshape(n, -1), demo_w)
         matched = demo_step[index]
         far_steps = np.flatnonzero(np.abs(matched - t) > far)
         code = int(outcomes[i])

@@ -154,7 +154,7 @@ def rollout_phases(
     for i, z in enumerate(runs):
         n = int(min(max(lengths[i], 1), rollout_obs.shape[1]))
         t = np.arange(n)
-        past = np.clip(t[:, None] + np.arange(-to + 1, 1)[None, :], 0, None)
+        past, _, _ = _window_rows(np.array([n]), to, 1)
         index, sq = nearest(z[past].reshape(n, -1), demo_w)
         matched = demo_step[index]
         far_steps = np.flatnonzero(np.abs(matched - t) > far)

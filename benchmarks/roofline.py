@@ -1,7 +1,7 @@
 """Work per episode from XLA's cost analysis: denoiser FLOPs and MJX physics bytes.
 
     python -m benchmarks.roofline [--task pick_place] [--policy DIR] [--batch 256]
-        --out results/perf/roofline.json
+        [--rate-size N] --out results/perf/roofline.json
 
 Compiles (on the default device) one batched denoiser call of the shipped policy and one
 batched `mjx.step` of the task scene (Franka + G0), reads XLA's ``cost_analysis`` (flops,
@@ -10,6 +10,13 @@ steps of the denoiser, and chunks x Ta x N_SUBSTEPS physics steps. Dividing by a
 peak FLOP rate and memory bandwidth gives each part's floor (``results/perf/README.md``).
 XLA counts the bytes of every operation's operands, so on a backend that fuses more (GPU)
 fewer bytes move: the physics floor from these bytes is conservative.
+
+It also measures the device's own rates (``--rate-size N``, default 8192 on an accelerator
+and 1024 on CPU; 0 skips them): a float32 N x N matmul at the default matmul precision
+(TF32 on recent NVIDIA cards) and at ``highest``, and an elementwise ``y = 2x + 1`` over
+N x N x 16 floats (read plus write, i.e. the memory bandwidth a streaming kernel gets),
+each the best of 5 timed calls after a compiling one. From them: each part's floor per
+episode (``*_floor_s_per_episode``) and the physics steps/s the bytes allow.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 from benchmarks import report
@@ -27,6 +35,45 @@ def _cost(compiled) -> dict:
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list | tuple) else cost
     return {"flops": float(cost.get("flops", 0.0)), "bytes": float(cost.get("bytes accessed", 0.0))}
+
+
+def _best_s(fn, *args, repeats: int = 5) -> float:
+    import jax
+
+    jax.block_until_ready(fn(*args))  # compile
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def measure_rates(size: int) -> dict:
+    """The default device's matmul FLOP/s (default and highest precision) and bytes/s."""
+    import jax
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.key(0), (size, size), jnp.float32)
+    b = jax.random.normal(jax.random.key(1), (size, size), jnp.float32)
+    rates = {"rate_size": size}
+    for name, precision in (("default", None), ("highest", jax.lax.Precision.HIGHEST)):
+        fn = jax.jit(lambda x, y, p=precision: jnp.matmul(x, y, precision=p))
+        rates[f"matmul_flops_per_s_{name}"] = 2.0 * size**3 / _best_s(fn, a, b)
+    x = jnp.ones((16 * size, size), jnp.float32)
+    stream = _best_s(jax.jit(lambda v: 2.0 * v + 1.0), x)
+    rates["memory_bytes_per_s"] = 2.0 * x.size * x.dtype.itemsize / stream
+    return rates
+
+
+def floors(record: dict) -> dict:
+    """Each part's time floor per episode from the measured rates."""
+    bw, mm = record["memory_bytes_per_s"], record["matmul_flops_per_s_default"]
+    return {
+        "denoiser_floor_s_per_episode": record["denoiser_flops_per_episode"] / mm,
+        "physics_floor_s_per_episode": record["physics_bytes_per_episode"] / bw,
+        "physics_floor_steps_per_s": bw / record["physics_bytes_per_step"],
+    }
 
 
 def measure(task: str, policy: Path, batch: int) -> dict:
@@ -90,12 +137,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", default="pick_place", help=", ".join(TASKS))
     p.add_argument("--policy", default=None, help="default results/policies/TASK/diffusion")
     p.add_argument("--batch", type=int, default=256, help="batch of the compiled calls")
+    p.add_argument(
+        "--rate-size", type=int, default=None, help="matmul side for the rates (0: skip them)"
+    )
     p.add_argument("--out", required=True, help="JSON to write")
     args = p.parse_args(argv)
     if args.task not in TASKS:
         p.error(f"unknown --task {args.task!r}; known: {TASKS}")
     if not 1 <= args.batch <= 65_536:
         p.error(f"--batch={args.batch}: allowed [1, 65536]")
+    if args.rate_size is not None and not 0 <= args.rate_size <= 32_768:
+        p.error(f"--rate-size={args.rate_size}: allowed [0, 32768]")
     policy = Path(args.policy or f"results/policies/{args.task}/diffusion")
     if not policy.is_dir():
         p.error(f"--policy {str(policy)!r} does not exist")
@@ -105,6 +157,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         p.error(str(err))
     record = measure(args.task, policy, args.batch)
+    size = args.rate_size
+    if size is None:
+        import jax
+
+        size = 1024 if jax.default_backend() == "cpu" else 8192
+    if size:
+        record.update(measure_rates(size))
+        record.update(floors(record))
     report.write_atomic(out, json.dumps(record, indent=1) + "\n")
     print(json.dumps(record, indent=1))
     return 0

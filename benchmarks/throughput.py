@@ -3,7 +3,7 @@
     python -m benchmarks.throughput [--task pick_place] [--batch 256,1024,4096,16384]
         [--policy DIR] [--steps N] [--parts physics,loop,sequential,threaded,sweep]
         [--sequential-episodes 2] [--threaded-batch 256] [--threads N] [--repeats 2]
-        [--out results/perf/<device>.json] [--merge]
+        [--pad-contact box|edge] [--out results/perf/<device>.json] [--merge]
 
 Every argument (and the policy) is checked before anything is compiled; bad input prints
 one line on stderr, exits with code 2 and writes nothing. Each compiled program is timed
@@ -44,6 +44,10 @@ Parts:
    block, platform 0.09 m, G0..G5, all methods, 100 episodes) and the number of episodes
    its CSV reports (``case1_sweep_wall_s``, ``case1_sweep_episodes``; null, with
    ``case1_sweep_error``, if it is not available or fails).
+
+``--pad-contact edge`` builds every scene of every part (MJX and C MuJoCo alike, and the
+case-1 sweep) with the edge-capsule pad contacts of `envs.scene.SceneOptions`; the record
+says which (``pad_contact``), and ``--merge`` refuses to mix the two in one file.
 
 Episodes of the CPU peers run min(max_steps, T) control steps with no outcome checks (see
 `benchmarks._cpu_reference` for what they simplify). Skipped parts are null in the JSON;
@@ -132,6 +136,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="threaded peer threads (all cores)")
     p.add_argument("--repeats", type=int, default=2, help="steady-state calls per program")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--pad-contact",
+        default="box",
+        help="box (the pads meet the table and platform; default) or edge (a capsule along "
+        "each pad's lower edge does: fewer contacts)",
+    )
     p.add_argument("--out", default=None, help="JSON to write (default results/perf/<device>)")
     p.add_argument("--merge", action="store_true", help="update an existing --out file")
     # Test options: a shorter policy horizon, and the untrained fallback's preset.
@@ -177,6 +187,7 @@ class Plan:
     threads: int
     repeats: int
     seed: int
+    pad_contact: str
     loop_chunks: int | None
     fallback_preset: str
     out: Path | None
@@ -186,6 +197,7 @@ class Plan:
 def validate(args: argparse.Namespace) -> Plan:
     """Checks the arguments (no JAX, nothing compiled); ValueError names the problem."""
     from dpadapt_jax import config as cfg
+    from envs.scene import PAD_CONTACTS
     from envs.tasks import ALL_TASKS, make_config
 
     if args.task not in ALL_TASKS:
@@ -195,6 +207,10 @@ def validate(args: argparse.Namespace) -> Plan:
     unknown = sorted(set(parts) - set(PARTS))
     if not parts or unknown:
         raise ValueError(f"--parts={args.parts!r}: allowed a comma list of {', '.join(PARTS)}")
+    if args.pad_contact not in PAD_CONTACTS:
+        raise ValueError(
+            f"--pad-contact {args.pad_contact!r} is unknown; known: {', '.join(PAD_CONTACTS)}"
+        )
     max_steps = make_config(args.task).max_steps
     _check("steps", args.steps, 1, 10_000)
     _check("sequential-episodes", args.sequential_episodes, 1, 10_000)
@@ -229,6 +245,7 @@ def validate(args: argparse.Namespace) -> Plan:
         threads=threads,
         repeats=args.repeats,
         seed=args.seed,
+        pad_contact=args.pad_contact,
         loop_chunks=args.loop_chunks,
         fallback_preset=args.fallback_preset,
         out=out,
@@ -304,7 +321,9 @@ class Bench:
         import envs
 
         if grippers not in self._envs:
-            self._envs[grippers] = envs.load(self.plan.task, gripper=list(grippers))
+            self._envs[grippers] = envs.load(
+                self.plan.task, gripper=list(grippers), pad_contact=self.plan.pad_contact
+            )
         return self._envs[grippers]
 
     @property
@@ -812,16 +831,22 @@ def part_threaded(bench: Bench, record: dict) -> None:
     )
 
 
+def case1_args(pad_contact: str) -> list[str]:
+    """The case-1 sweep's arguments (with ``--pad-contact`` where it is not the default)."""
+    return CASE1_ARGS + ([] if pad_contact == "box" else ["--pad-contact", pad_contact])
+
+
 def part_sweep(bench: Bench, record: dict) -> None:
     import importlib
 
+    args = case1_args(bench.plan.pad_contact)
     wall = episodes = error = None
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "case1.csv")
         t0 = time.perf_counter()
         try:
             sweep = importlib.import_module("benchmarks.sweep")
-            rc = sweep.main([*CASE1_ARGS, "--out", path])
+            rc = sweep.main([*args, "--out", path])
         except SystemExit as err:
             rc = err.code
         except Exception as err:  # the sweep is developed separately: record, go on
@@ -839,7 +864,7 @@ def part_sweep(bench: Bench, record: dict) -> None:
     record["case1_sweep_wall_s"] = wall
     record["case1_sweep_episodes"] = episodes if error is None else None
     record["case1_sweep_error"] = error
-    record["case1_sweep_command"] = "python -m benchmarks.sweep " + shlex.join(CASE1_ARGS)
+    record["case1_sweep_command"] = "python -m benchmarks.sweep " + shlex.join(args)
     print(
         f"case 1 sweep: {wall:.1f} s, {episodes} episodes"
         if error is None
@@ -892,6 +917,7 @@ def _header(plan: Plan, argv: list[str]) -> dict:
         physics_steps=plan.steps,
         repeats=plan.repeats,
         seed=plan.seed,
+        pad_contact=plan.pad_contact,
         parts=list(plan.parts),
         notes=NOTES,
     )
@@ -980,6 +1006,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(
                 f"--merge: {str(out)!r} holds {old.get('task')!r} on {old.get('device')!r}, "
                 f"this run is {plan.task!r} on {kind!r}"
+            )
+        old_pads = None if old is None else old.get("pad_contact", "box")
+        if old_pads is not None and old_pads != plan.pad_contact:
+            raise ValueError(
+                f"--merge: {str(out)!r} was measured with --pad-contact {old_pads}, this run "
+                f"uses {plan.pad_contact}: write it to another --out"
             )
     except ValueError as err:
         fail(f"{PROG}: error: {err}")

@@ -91,6 +91,30 @@ def test_record_has_every_measure(record):
     # The sweep was not asked for: null, not an error.
     assert record["case1_sweep_wall_s"] is None and record["case1_sweep_error"] is None
     assert "loop env-st/s" in tp.table(record)
+    assert record["pad_contact"] == "box"
+
+
+def test_merge_refuses_other_pad_contacts(record, tmp_path, capsys):
+    out = tmp_path / "perf.json"
+    out.write_text(json.dumps(record))
+    before = out.read_bytes()
+    with pytest.raises(SystemExit) as err:
+        tp.main(["--parts", "physics", "--pad-contact", "edge", "--out", str(out), "--merge"])
+    assert err.value.code == 2
+    assert "--pad-contact box" in capsys.readouterr().err
+    assert out.read_bytes() == before and sorted(tmp_path.iterdir()) == [out]
+
+
+def test_edge_pads_reach_the_scene_and_the_sweep():
+    plan = tp.validate(tp._parser().parse_args(["--parts", "physics", "--pad-contact", "edge"]))
+    names = set(_geom_names(tp.Bench(plan).env_g0.mj_models[0]))
+    assert {"edge_left", "edge_right"} <= names
+    assert tp.case1_args("edge")[-2:] == ["--pad-contact", "edge"]
+    assert "--pad-contact" not in tp.case1_args("box")
+
+
+def _geom_names(model) -> list[str]:
+    return [model.geom(i).name for i in range(model.ngeom)]
 
 
 @pytest.mark.parametrize(
@@ -104,6 +128,7 @@ def test_record_has_every_measure(record):
         ["--steps", "0"],
         ["--threaded-batch", "0"],
         ["--policy", "no/such/policy"],
+        ["--pad-contact", "sphere"],
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(bad, tmp_path, capsys):
@@ -209,9 +234,33 @@ def test_roofline_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     from benchmarks import roofline
 
     out = tmp_path / "r.json"
-    for argv in (["--batch", "0"], ["--task", "stack"], ["--policy", str(tmp_path / "none")]):
+    for argv in (
+        ["--batch", "0"],
+        ["--task", "stack"],
+        ["--policy", str(tmp_path / "none")],
+        ["--rate-size", "-1"],
+    ):
         with pytest.raises(SystemExit) as exit_:
             roofline.main([*argv, "--out", str(out)])
         assert exit_.value.code == 2
         assert capsys.readouterr().err.count("\n") == 1
     assert not out.exists()
+
+
+def test_roofline_rates_and_floors():
+    from benchmarks import roofline
+
+    rates = roofline.measure_rates(64)
+    for key in ("matmul_flops_per_s_default", "matmul_flops_per_s_highest", "memory_bytes_per_s"):
+        assert _positive(rates[key]), key
+    work = dict(
+        rates,
+        denoiser_flops_per_episode=2e9,
+        physics_bytes_per_episode=4e9,
+        physics_bytes_per_step=2e6,
+    )
+    floor = roofline.floors(work)
+    assert floor["denoiser_floor_s_per_episode"] == pytest.approx(
+        2e9 / rates["matmul_flops_per_s_default"]
+    )
+    assert floor["physics_floor_steps_per_s"] == pytest.approx(rates["memory_bytes_per_s"] / 2e6)

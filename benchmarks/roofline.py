@@ -60,9 +60,16 @@ def measure_rates(size: int) -> dict:
     for name, precision in (("default", None), ("highest", jax.lax.Precision.HIGHEST)):
         fn = jax.jit(lambda x, y, p=precision: jnp.matmul(x, y, precision=p))
         rates[f"matmul_flops_per_s_{name}"] = 2.0 * size**3 / _best_s(fn, a, b)
-    x = jnp.ones((16 * size, size), jnp.float32)
-    stream = _best_s(jax.jit(lambda v: 2.0 * v + 1.0), x)
-    rates["memory_bytes_per_s"] = 2.0 * x.size * x.dtype.itemsize / stream
+    # The stream writes into its donated input, so no call pays for a fresh allocation.
+    step = jax.jit(lambda v: 2.0 * v + 1.0, donate_argnums=0)
+    x = step(jnp.ones((16 * size, size), jnp.float32))  # compile
+    nbytes = 2.0 * x.size * x.dtype.itemsize
+    best = math.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        x = jax.block_until_ready(step(x))
+        best = min(best, time.perf_counter() - t0)
+    rates["memory_bytes_per_s"] = nbytes / best
     return rates
 
 

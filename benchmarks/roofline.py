@@ -29,24 +29,13 @@ from pathlib import Path
 
 from benchmarks import report
 from benchmarks._cli import OneLineParser, check_output_file
+from benchmarks.projection_bench import time_compiled
 
 
 def _cost(compiled) -> dict:
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list | tuple) else cost
     return {"flops": float(cost.get("flops", 0.0)), "bytes": float(cost.get("bytes accessed", 0.0))}
-
-
-def _best_s(fn, *args, repeats: int = 5) -> float:
-    import jax
-
-    jax.block_until_ready(fn(*args))  # compile
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def measure_rates(size: int) -> dict:
@@ -59,8 +48,10 @@ def measure_rates(size: int) -> dict:
     rates = {"rate_size": size}
     for name, precision in (("default", None), ("highest", jax.lax.Precision.HIGHEST)):
         fn = jax.jit(lambda x, y, p=precision: jnp.matmul(x, y, precision=p))
-        rates[f"matmul_flops_per_s_{name}"] = 2.0 * size**3 / _best_s(fn, a, b)
-    # The stream writes into its donated input, so no call pays for a fresh allocation.
+        timing, _ = time_compiled(fn, (a, b), 5)  # the first call compiles
+        rates[f"matmul_flops_per_s_{name}"] = 2.0 * size**3 / timing["steady_min_s"]
+    # The stream writes into its donated input, so no call pays for a fresh allocation (and
+    # each call takes the last one's output: `time_compiled` would reuse a donated buffer).
     step = jax.jit(lambda v: 2.0 * v + 1.0, donate_argnums=0)
     x = step(jnp.ones((16 * size, size), jnp.float32))  # compile
     nbytes = 2.0 * x.size * x.dtype.itemsize

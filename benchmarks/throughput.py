@@ -1007,11 +1007,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"--merge: {str(out)!r} holds {old.get('task')!r} on {old.get('device')!r}, "
                 f"this run is {plan.task!r} on {kind!r}"
             )
-        old_pads = None if old is None else old.get("pad_contact", "box")
-        if old_pads is not None and old_pads != plan.pad_contact:
+        if old is not None and old.get("pad_contact", "box") != plan.pad_contact:
             raise ValueError(
-                f"--merge: {str(out)!r} was measured with --pad-contact {old_pads}, this run "
-                f"uses {plan.pad_contact}: write it to another --out"
+                f"--merge: {str(out)!r} was measured with --pad-contact "
+                f"{old.get('pad_contact', 'box')}, this run uses {plan.pad_contact}: "
+                "write it to another --out"
             )
     except ValueError as err:
         fail(f"{PROG}: error: {err}")

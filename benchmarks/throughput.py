@@ -1,9 +1,10 @@
 """Throughput of the benchmark: MJX physics, the compiled policy loop, and CPU peers.
 
     python -m benchmarks.throughput [--task pick_place] [--batch 256,1024,4096,16384]
-        [--policy DIR] [--steps N] [--parts physics,loop,sequential,threaded,sweep]
+        [--policy DIR] [--steps N] [--parts physics,loop,replay,sequential,threaded,sweep]
         [--sequential-episodes 2] [--threaded-batch 256] [--threads N] [--repeats 2]
-        [--pad-contact box|edge] [--out results/perf/<device>.json] [--merge]
+        [--pad-contact box|edge] [--no-exhaustive-solver]
+        [--out results/perf/<device>.json] [--merge]
 
 Every argument (and the policy) is checked before anything is compiled; bad input prints
 one line on stderr, exits with code 2 and writes nothing. Each compiled program is timed
@@ -30,17 +31,29 @@ Parts:
    projection; the same executable), scaled by the number of chunks, and the physics time
    of part 1 scaled to T steps: ``breakdown`` {denoiser_s, projection_s, physics_s} per
    batch of episodes and their fractions of the estimated total.
-3. ``sequential``: one episode at a time in C MuJoCo (``mujoco.mj_step`` on the G0 scene of
+3. ``replay``: physics on the loop's own trajectories. Per batch size, the loop of part 2
+   once more with ``record_full`` (its first call: ``replay_record_first_call_s``), then
+   its executed actions [B, T, 7] replayed through the physics program of part 1 on the
+   same 6-gripper batch and resets (decided episodes frozen, as in the loop), timed against
+   the expert in that same program: ``replay_physics_env_steps_per_s``,
+   ``expert6_physics_env_steps_per_s``, their time ratio ``replay_over_expert6`` and the
+   share of replayed episodes that end as in the loop (``replay_outcome_agreement``; the
+   two programs round differently and contacts amplify it). Both again with the solver's
+   early exit off (`exhaustive_solver`: every substep runs all ``opt.iterations``;
+   ``*_all_iterations_*``; ``--no-exhaustive-solver`` skips them), the bound that a batch
+   reaches when some episode is always in a hard contact. The loop's breakdown then takes
+   its physics from the replay (``breakdown.physics_source``).
+4. ``sequential``: one episode at a time in C MuJoCo (``mujoco.mj_step`` on the G0 scene of
    `envs.scene.make_model`), the numpy controller and observation of
    `benchmarks._cpu_reference`, and the policy as one jitted single-observation
    `constrained_predict` (``dp_ap``) per chunk on the default JAX device:
    ``sequential_episodes_per_s``.
-4. ``threaded``: the multi-threaded C MuJoCo peer: ``--threaded-batch`` episodes (grippers
+5. ``threaded``: the multi-threaded C MuJoCo peer: ``--threaded-batch`` episodes (grippers
    G0..G5 cycled) advanced together by a persistent ``mujoco.rollout.Rollout`` thread pool
    (``--threads``, default all host cores), one call per control step (N_SUBSTEPS physics
    steps), the policy batched on the JAX device every Ta steps and the numpy controller
    computing every episode's controls between calls: ``threaded_peer_episodes_per_s``.
-5. ``sweep``: wall time of `benchmarks.sweep.main` for Table I case 1 (pick_place, Franka,
+6. ``sweep``: wall time of `benchmarks.sweep.main` for Table I case 1 (pick_place, Franka,
    block, platform 0.09 m, G0..G5, all methods, 100 episodes) and the number of episodes
    its CSV reports (``case1_sweep_wall_s``, ``case1_sweep_episodes``; null, with
    ``case1_sweep_error``, if it is not available or fails).
@@ -78,8 +91,8 @@ from benchmarks.projection_bench import _git_sha, _write_atomic, time_compiled
 
 PROG = "benchmarks.throughput"
 REPO = Path(__file__).resolve().parents[1]
-PARTS = ("physics", "loop", "sequential", "threaded", "sweep")
-POLICY_PARTS = ("loop", "sequential", "threaded")
+PARTS = ("physics", "loop", "replay", "sequential", "threaded", "sweep")
+POLICY_PARTS = ("loop", "replay", "sequential", "threaded")
 DEFAULT_BATCHES = "256,1024,4096,16384"
 CATALOGUE = ("G0", "G1", "G2", "G3", "G4", "G5")
 GRID_TCP_OFFSETS = (0.15, 0.20)  # m: the two grid grippers of the 8-configuration batch
@@ -108,7 +121,8 @@ NOTES = [
     "physics: make_scripted_rollout with the expert (includes reset and recording obs/actions)",
     "compile_s = first call - steady median (compile plus any first-run overhead)",
     "loop env steps count every computed step (decided episodes stay frozen but are computed)",
-    "breakdown: constrained_predict on start-of-episode observations; physics from part 1",
+    "breakdown: constrained_predict on start-of-episode observations; physics from the "
+    "replay part when it ran, else from part 1 scaled to the loop's steps",
     "CPU peers: fixed episode length, no outcome checks, grasped flag from the jaw opening",
     "threaded peer: kinematics recomputed from the state after each rollout call (MJX and "
     "mj_step keep those of the last substep's start); no solver warm start across calls",
@@ -141,6 +155,12 @@ def _parser() -> argparse.ArgumentParser:
         default="box",
         help="box (the pads meet the table and platform; default) or edge (a capsule along "
         "each pad's lower edge does: fewer contacts)",
+    )
+    p.add_argument(
+        "--exhaustive-solver",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the replay part also runs every solver iteration (the batch's upper bound)",
     )
     p.add_argument("--out", default=None, help="JSON to write (default results/perf/<device>)")
     p.add_argument("--merge", action="store_true", help="update an existing --out file")
@@ -188,6 +208,7 @@ class Plan:
     repeats: int
     seed: int
     pad_contact: str
+    exhaustive_solver: bool
     loop_chunks: int | None
     fallback_preset: str
     out: Path | None
@@ -246,6 +267,7 @@ def validate(args: argparse.Namespace) -> Plan:
         repeats=args.repeats,
         seed=args.seed,
         pad_contact=args.pad_contact,
+        exhaustive_solver=args.exhaustive_solver,
         loop_chunks=args.loop_chunks,
         fallback_preset=args.fallback_preset,
         out=out,
@@ -372,6 +394,37 @@ class Bench:
     def episode_steps(self) -> int:
         """Control steps of a CPU-peer episode: min(max_steps, the loop's T)."""
         return min(self.plan.max_steps, self.n_chunks * self.policy()[0].n_action_steps)
+
+    def loop_program(self, record_full: bool):
+        """The compiled policy loop of part 2 over G0..G5 (``record_full``: also the executed
+        actions, for the replay part)."""
+        from dpadapt_jax import methods as me
+        from dpadapt_jax import rollout as ro
+
+        config, _, normalizer, _ = self.policy()
+        return ro.make_policy_rollout(
+            self.env6,
+            config,
+            normalizer,
+            n_chunks=self.n_chunks,
+            layout=me.obs_layout(self.env6.has_cup),
+            record_z=False,
+            record_full=record_full,
+        )
+
+    def loop_args(self, batch: int) -> tuple:
+        """(params, rngs, configs, switches) of B loop episodes: grippers G0..G5 cycled,
+        `METHOD` in every episode."""
+        import jax.numpy as jnp
+
+        from dpadapt_jax import rollout as ro
+        from envs.tasks.rollout import episode_keys
+
+        params = self.policy()[1]
+        configs = jnp.arange(batch, dtype=jnp.int32) % len(self.env6.grippers)
+        rngs = episode_keys(self.plan.seed, 0, batch)
+        switches = ro.mixed_batch([METHOD] * batch, NUM_INFERENCE_STEPS, k_proj=K_PROJ)
+        return params, rngs, configs, switches
 
     def switch(self, name: str):
         from dpadapt_jax import methods as me
@@ -542,35 +595,42 @@ def _start_histories(bench: Bench, batch: int):
     return np.repeat(obs[:, None], config.n_obs_steps, axis=1)
 
 
+def _breakdown(row: dict, n_chunks: int, physics_s: float | None, source: str) -> dict:
+    """Denoiser / projection / physics seconds per batch of loop episodes and their fractions:
+    the policy from the batched chunk timings of ``row``, the physics measured elsewhere
+    (``source``: "expert", the physics part scaled to the loop's T steps, or "replay", the
+    loop's own actions replayed through the physics program)."""
+    denoiser = n_chunks * row["predict_dp_chunk_s"]
+    projection = n_chunks * max(row["predict_dp_ap_chunk_s"] - row["predict_dp_chunk_s"], 0.0)
+    parts = {"denoiser_s": denoiser, "projection_s": projection, "physics_s": physics_s}
+    known = sum(v for v in parts.values() if v is not None)
+    loop_s = row.get("loop_steady_s")
+    return dict(
+        **parts,
+        **{
+            k.replace("_s", "_fraction"): (None if v is None else v / known)
+            for k, v in parts.items()
+        },
+        physics_source=source if physics_s is not None else None,
+        estimate_over_loop=(known / loop_s) if physics_s is not None and loop_s else None,
+    )
+
+
 def part_loop(bench: Bench, record: dict) -> None:
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from dpadapt_jax import methods as me
-    from dpadapt_jax import rollout as ro
-    from envs.tasks.rollout import episode_keys
-
     plan = bench.plan
-    env = bench.env6
     config, params, normalizer, _ = bench.policy()
     n_chunks = bench.n_chunks
     t_steps = n_chunks * config.n_action_steps
-    run = ro.make_policy_rollout(
-        env,
-        config,
-        normalizer,
-        n_chunks=n_chunks,
-        layout=me.obs_layout(env.has_cup),
-        record_z=False,
-    )
+    run = bench.loop_program(record_full=False)
     _, batched = bench.predict()
-    g = len(env.grippers)
     for batch in plan.batches:
-        configs = jnp.arange(batch, dtype=jnp.int32) % g
-        rngs = episode_keys(plan.seed, 0, batch)
-        switches = ro.mixed_batch([METHOD] * batch, NUM_INFERENCE_STEPS, k_proj=K_PROJ)
-        timing, out = _timing(run, (params, rngs, configs, switches), plan.repeats)
+        args = bench.loop_args(batch)
+        configs = args[2]
+        timing, out = _timing(run, args, plan.repeats)
         row = record["per_batch"].setdefault(str(batch), {})
         row.update(
             {
@@ -595,24 +655,13 @@ def part_loop(bench: Bench, record: dict) -> None:
             t, _ = _timing(batched, args, plan.repeats)
             compile_s = t["compile_s"] if compile_s is None else compile_s
             per_chunk[name] = t["steady_s"]
-        denoiser = n_chunks * per_chunk["dp"]
-        projection = n_chunks * max(per_chunk[METHOD] - per_chunk["dp"], 0.0)
-        physics = None
-        if row.get("physics_steady_s") is not None and row.get("physics_steps"):
-            physics = row["physics_steady_s"] * t_steps / row["physics_steps"]
-        parts = {"denoiser_s": denoiser, "projection_s": projection, "physics_s": physics}
-        known = sum(v for v in parts.values() if v is not None)
         row["predict_compile_s"] = compile_s
         row["predict_dp_chunk_s"] = per_chunk["dp"]
         row["predict_dp_ap_chunk_s"] = per_chunk[METHOD]
-        row["breakdown"] = dict(
-            **parts,
-            **{
-                k.replace("_s", "_fraction"): (None if v is None else v / known)
-                for k, v in parts.items()
-            },
-            estimate_over_loop=(known / timing["steady_s"]) if physics is not None else None,
-        )
+        physics = None
+        if row.get("physics_steady_s") is not None and row.get("physics_steps"):
+            physics = row["physics_steady_s"] * t_steps / row["physics_steps"]
+        row["breakdown"] = _breakdown(row, n_chunks, physics, "expert")
         print(
             f"loop B={batch}: {row['loop_env_steps_per_s']:,.0f} env-steps/s, "
             f"{row['loop_episodes_per_s']:,.1f} episodes/s (compile {timing['compile_s']:.1f} s); "
@@ -628,6 +677,91 @@ def part_loop(bench: Bench, record: dict) -> None:
         action_steps=config.n_action_steps,
         steps_per_episode=t_steps,
     )
+
+
+def exhaustive_solver(env):
+    """A copy of ``env`` whose constraint solver runs all ``opt.iterations`` in every
+    substep (``opt.tolerance = 0``: no early exit), with its own signature (so its compiled
+    programs are its own). On a batch, MJX's solver loop runs until the slowest episode has
+    converged; this is that loop's upper bound."""
+    import copy
+
+    import jax
+    import jax.numpy as jnp
+
+    base = type(env)
+    twin = copy.copy(env)
+    twin.__class__ = type(base.__name__ + "AllIterations", (base,), {"__module__": __name__})
+    model = env.model.replace(opt=env.model.opt.replace(tolerance=jnp.float32(0.0)))
+    twin.model = model
+    twin._model_leaves, twin._model_treedef = jax.tree_util.tree_flatten(model)
+    return twin
+
+
+def part_replay(bench: Bench, record: dict) -> None:
+    """Physics on the loop's own trajectories: per batch, the loop (``record_full``) once,
+    then its executed actions replayed through the physics part's program
+    (`make_scripted_rollout` on the same 6-gripper batch and resets, decided episodes frozen
+    as in the loop) against the expert in the same program, each with the solver as shipped
+    and with every solver iteration run (`exhaustive_solver`)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from dpadapt_jax.rollout import episode_keys_split
+    from envs.tasks.rollout import make_scripted_rollout
+
+    plan = bench.plan
+    config = bench.policy()[0]
+    n_chunks = bench.n_chunks
+    t_steps = n_chunks * config.n_action_steps
+    recorder = bench.loop_program(record_full=True)
+    env = bench.env6
+    envs_by_solver = {"": env}
+    if plan.exhaustive_solver:
+        envs_by_solver["_all_iterations"] = exhaustive_solver(env)
+    for batch in plan.batches:
+        params, rngs, configs, switches = bench.loop_args(batch)
+        t0 = time.perf_counter()
+        loop = recorder(params, rngs, configs, switches)
+        actions = jax.block_until_ready(loop.actions)
+        record_s = time.perf_counter() - t0
+        resets = jax.vmap(lambda k: episode_keys_split(k)[0])(rngs)
+        row = record["per_batch"].setdefault(str(batch), {})
+        row["replay_record_first_call_s"] = record_s
+        for suffix, solver_env in envs_by_solver.items():
+            run = make_scripted_rollout(solver_env, t_steps)
+            for name, use in (("replay", True), ("expert6", False)):
+                args = (resets, configs, actions, jnp.full((batch,), use))
+                timing, out = _timing(run, args, plan.repeats)
+                row[f"{name}_physics{suffix}_steady_s"] = timing["steady_s"]
+                row[f"{name}_physics{suffix}_env_steps_per_s"] = (
+                    batch * t_steps / timing["steady_s"]
+                )
+                if name == "replay":
+                    row[f"replay{suffix}_compile_s"] = timing["compile_s"]
+                    agree = np.asarray(out.outcome) == np.asarray(loop.outcome)
+                    row[f"replay{suffix}_outcome_agreement"] = float(agree.mean())
+        row["replay_over_expert6"] = (
+            row["replay_physics_steady_s"] / row["expert6_physics_steady_s"]
+        )
+        if row.get("predict_dp_chunk_s") is not None:
+            row["breakdown"] = _breakdown(row, n_chunks, row["replay_physics_steady_s"], "replay")
+        bound = ""
+        if plan.exhaustive_solver:
+            bound = (
+                f" (every solver iteration: "
+                f"{row['replay_physics_all_iterations_env_steps_per_s']:,.0f} / "
+                f"{row['expert6_physics_all_iterations_env_steps_per_s']:,.0f})"
+            )
+        print(
+            f"replay B={batch}: the loop's actions {row['replay_physics_env_steps_per_s']:,.0f}, "
+            f"the expert's {row['expert6_physics_env_steps_per_s']:,.0f} env-steps/s{bound}; "
+            f"outcomes agree {row['replay_outcome_agreement']:.0%}",
+            flush=True,
+        )
+        if bench.save is not None:
+            bench.save()
 
 
 def part_sequential(bench: Bench, record: dict) -> None:
@@ -878,6 +1012,7 @@ def part_sweep(bench: Bench, record: dict) -> None:
 PART_KEYS = {
     "physics": ("physics_8grippers", "physics_8grippers_env_steps_per_s"),
     "loop": ("loop",),
+    "replay": (),
     "sequential": ("sequential", "sequential_episodes_per_s"),
     "threaded": ("threaded", "threaded_peer_episodes_per_s", "threaded_threads"),
     "sweep": (
@@ -1038,6 +1173,7 @@ def main(argv: list[str] | None = None) -> int:
     runners = {
         "physics": part_physics,
         "loop": part_loop,
+        "replay": part_replay,
         "sequential": part_sequential,
         "threaded": part_threaded,
         "sweep": part_sweep,

@@ -28,7 +28,7 @@ ARGS = [
     "--steps",
     str(STEPS),
     "--parts",
-    "physics,loop,sequential,threaded",
+    "physics,loop,replay,sequential,threaded",
     "--sequential-episodes",
     "1",
     "--threaded-batch",
@@ -37,6 +37,7 @@ ARGS = [
     "1",
     "--loop-chunks",
     "1",
+    "--no-exhaustive-solver",
     "--fallback-preset",
     "tiny",
 ]
@@ -84,6 +85,18 @@ def test_record_has_every_measure(record):
         "threaded_threads",
     ):
         assert _positive(record[key]), key
+    # The replay part: the loop's actions and the expert through one physics program (the
+    # every-iteration bound is skipped here: one compile less); the breakdown uses the replay.
+    for key in (
+        "replay_physics_env_steps_per_s",
+        "expert6_physics_env_steps_per_s",
+        "replay_over_expert6",
+    ):
+        assert _positive(row[key]), key
+    assert "replay_physics_all_iterations_steady_s" not in row  # --no-exhaustive-solver
+    assert 0.0 <= row["replay_outcome_agreement"] <= 1.0
+    assert breakdown["physics_source"] == "replay"
+    assert breakdown["physics_s"] == row["replay_physics_steady_s"]
     assert record["physics_8grippers"]["batch"] == BATCH
     assert len(record["physics_8grippers"]["grippers"]) == 8
     assert record["loop"]["steps_per_episode"] == 8
@@ -155,6 +168,16 @@ def test_plot(record, tmp_path):
     path.write_text(json.dumps(record))
     assert plot_throughput.main([str(path)]) == 0
     assert (tmp_path / "perf.png").stat().st_size > 0
+
+
+def test_exhaustive_solver_is_its_own_environment():
+    env = envs.load("pick_place", gripper=["G0", "G1"])
+    twin = tp.exhaustive_solver(env)
+    assert float(twin.model_at(1).opt.tolerance) == 0.0
+    assert float(env.model_at(1).opt.tolerance) > 0.0  # the original is untouched
+    assert twin.signature != env.signature  # so no compiled program is shared
+    assert twin.model_at(1).opt.iterations == env.model_at(1).opt.iterations
+    np.testing.assert_array_equal(twin.model_at(1).body_mass, env.model_at(1).body_mass)
 
 
 def test_device_slug():

@@ -3,7 +3,7 @@
     python -m benchmarks.throughput [--task pick_place] [--batch 256,1024,4096,16384]
         [--policy DIR] [--steps N] [--parts physics,loop,replay,sequential,threaded,sweep]
         [--sequential-episodes 2] [--threaded-batch 256] [--threads N] [--repeats 2]
-        [--pad-contact box|edge] [--no-exhaustive-solver]
+        [--pad-contact box|edge] [--no-exhaustive-solver] [--replay-iterations N]
         [--out results/perf/<device>.json] [--merge]
 
 Every argument (and the policy) is checked before anything is compiled; bad input prints
@@ -41,7 +41,10 @@ Parts:
    two programs round differently and contacts amplify it). Both again with the solver's
    early exit off (`exhaustive_solver`: every substep runs all ``opt.iterations``;
    ``*_all_iterations_*``; ``--no-exhaustive-solver`` skips them), the bound that a batch
-   reaches when some episode is always in a hard contact. The loop's breakdown then takes
+   reaches when some episode is always in a hard contact; and with ``--replay-iterations
+   N`` solver iterations (``*_iterN_*``; shipped: 5). Each records both outcome counts
+   (``replay*_outcomes``, ``expert6*_outcomes``): fewer iterations are only a lever if the
+   expert still succeeds with them. The loop's breakdown then takes
    its physics from the replay (``breakdown.physics_source``).
 4. ``sequential``: one episode at a time in C MuJoCo (``mujoco.mj_step`` on the G0 scene of
    `envs.scene.make_model`), the numpy controller and observation of
@@ -162,6 +165,12 @@ def _parser() -> argparse.ArgumentParser:
         default=True,
         help="the replay part also runs every solver iteration (the batch's upper bound)",
     )
+    p.add_argument(
+        "--replay-iterations",
+        type=int,
+        default=None,
+        help="the replay part also runs with this many solver iterations (shipped: 5)",
+    )
     p.add_argument("--out", default=None, help="JSON to write (default results/perf/<device>)")
     p.add_argument("--merge", action="store_true", help="update an existing --out file")
     # Test options: a shorter policy horizon, and the untrained fallback's preset.
@@ -209,6 +218,7 @@ class Plan:
     seed: int
     pad_contact: str
     exhaustive_solver: bool
+    replay_iterations: int | None
     loop_chunks: int | None
     fallback_preset: str
     out: Path | None
@@ -240,6 +250,7 @@ def validate(args: argparse.Namespace) -> Plan:
     _check("repeats", args.repeats, 1, 1000)
     _check("seed", args.seed, 0, 2**31 - 1)
     _check("loop-chunks", args.loop_chunks, 1, 10_000)
+    _check("replay-iterations", args.replay_iterations, 1, 100)
     if args.fallback_preset not in cfg.PRESET_NAMES:
         raise ValueError(f"unknown --fallback-preset {args.fallback_preset!r}")
     policy_dir = dataset_dir = None
@@ -268,6 +279,7 @@ def validate(args: argparse.Namespace) -> Plan:
         seed=args.seed,
         pad_contact=args.pad_contact,
         exhaustive_solver=args.exhaustive_solver,
+        replay_iterations=args.replay_iterations,
         loop_chunks=args.loop_chunks,
         fallback_preset=args.fallback_preset,
         out=out,
@@ -679,23 +691,36 @@ def part_loop(bench: Bench, record: dict) -> None:
     )
 
 
-def exhaustive_solver(env):
-    """A copy of ``env`` whose constraint solver runs all ``opt.iterations`` in every
-    substep (``opt.tolerance = 0``: no early exit), with its own signature (so its compiled
-    programs are its own). On a batch, MJX's solver loop runs until the slowest episode has
-    converged; this is that loop's upper bound."""
+def solver_variant(env, *, tolerance: float | None = None, iterations: int | None = None):
+    """A copy of ``env`` with the constraint solver's ``opt.tolerance`` and/or
+    ``opt.iterations`` replaced, under its own signature (so its compiled programs are its
+    own). Nothing else of the model changes."""
     import copy
 
     import jax
     import jax.numpy as jnp
 
+    opt, name = {}, ""
+    if tolerance is not None:
+        opt["tolerance"] = jnp.float32(tolerance)
+        name += f"Tol{tolerance:g}"
+    if iterations is not None:
+        opt["iterations"] = int(iterations)
+        name += f"Iter{iterations}"
     base = type(env)
     twin = copy.copy(env)
-    twin.__class__ = type(base.__name__ + "AllIterations", (base,), {"__module__": __name__})
-    model = env.model.replace(opt=env.model.opt.replace(tolerance=jnp.float32(0.0)))
+    twin.__class__ = type(base.__name__ + name, (base,), {"__module__": __name__})
+    model = env.model.replace(opt=env.model.opt.replace(**opt))
     twin.model = model
     twin._model_leaves, twin._model_treedef = jax.tree_util.tree_flatten(model)
     return twin
+
+
+def exhaustive_solver(env):
+    """``env`` whose solver runs all ``opt.iterations`` in every substep (``opt.tolerance =
+    0``: no early exit). On a batch, MJX's solver loop runs until the slowest episode has
+    converged; this is that loop's upper bound."""
+    return solver_variant(env, tolerance=0.0)
 
 
 def part_replay(bench: Bench, record: dict) -> None:
@@ -703,12 +728,14 @@ def part_replay(bench: Bench, record: dict) -> None:
     then its executed actions replayed through the physics part's program
     (`make_scripted_rollout` on the same 6-gripper batch and resets, decided episodes frozen
     as in the loop) against the expert in the same program, each with the solver as shipped
-    and with every solver iteration run (`exhaustive_solver`)."""
+    and with every solver iteration run (`exhaustive_solver`), and with ``--replay-iterations``
+    solver iterations if given; outcome counts of both for each solver."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from dpadapt_jax.rollout import episode_keys_split
+    from envs.tasks import outcomes as oc
     from envs.tasks.rollout import make_scripted_rollout
 
     plan = bench.plan
@@ -720,6 +747,9 @@ def part_replay(bench: Bench, record: dict) -> None:
     envs_by_solver = {"": env}
     if plan.exhaustive_solver:
         envs_by_solver["_all_iterations"] = exhaustive_solver(env)
+    if plan.replay_iterations is not None:
+        n = plan.replay_iterations
+        envs_by_solver[f"_iter{n}"] = solver_variant(env, iterations=n)
     for batch in plan.batches:
         params, rngs, configs, switches = bench.loop_args(batch)
         t0 = time.perf_counter()
@@ -738,6 +768,7 @@ def part_replay(bench: Bench, record: dict) -> None:
                 row[f"{name}_physics{suffix}_env_steps_per_s"] = (
                     batch * t_steps / timing["steady_s"]
                 )
+                row[f"{name}{suffix}_outcomes"] = oc.count(np.asarray(out.outcome))
                 if name == "replay":
                     row[f"replay{suffix}_compile_s"] = timing["compile_s"]
                     agree = np.asarray(out.outcome) == np.asarray(loop.outcome)

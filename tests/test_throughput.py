@@ -95,6 +95,7 @@ def test_record_has_every_measure(record):
         assert _positive(row[key]), key
     assert "replay_physics_all_iterations_steady_s" not in row  # --no-exhaustive-solver
     assert 0.0 <= row["replay_outcome_agreement"] <= 1.0
+    assert sum(row["expert6_outcomes"].values()) == BATCH == sum(row["replay_outcomes"].values())
     assert breakdown["physics_source"] == "replay"
     assert breakdown["physics_s"] == row["replay_physics_steady_s"]
     assert record["physics_8grippers"]["batch"] == BATCH
@@ -142,6 +143,7 @@ def _geom_names(model) -> list[str]:
         ["--threaded-batch", "0"],
         ["--policy", "no/such/policy"],
         ["--pad-contact", "sphere"],
+        ["--replay-iterations", "0"],
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(bad, tmp_path, capsys):
@@ -178,6 +180,10 @@ def test_exhaustive_solver_is_its_own_environment():
     assert twin.signature != env.signature  # so no compiled program is shared
     assert twin.model_at(1).opt.iterations == env.model_at(1).opt.iterations
     np.testing.assert_array_equal(twin.model_at(1).body_mass, env.model_at(1).body_mass)
+    fewer = tp.solver_variant(env, iterations=3)
+    assert fewer.model_at(0).opt.iterations == 3 and env.model_at(0).opt.iterations == 5
+    assert float(fewer.model_at(0).opt.tolerance) == float(env.model_at(0).opt.tolerance)
+    assert len({env.signature, twin.signature, fewer.signature}) == 3
 
 
 def test_device_slug():

@@ -33,19 +33,21 @@ Parts:
    batch of episodes and their fractions of the estimated total.
 3. ``replay``: physics on the loop's own trajectories. Per batch size, the loop of part 2
    once more with ``record_full`` (its first call: ``replay_record_first_call_s``), then
-   its executed actions [B, T, 7] replayed through the physics program of part 1 on the
-   same 6-gripper batch and resets (decided episodes frozen, as in the loop), timed against
+   the first S = min(``--steps``, T) of its executed actions [B, T, 7] (``replay_steps``)
+   replayed through the physics program of part 1 on its 8-gripper model, episodes on
+   G0..G5 with the loop's resets (decided episodes frozen, as in the loop), timed against
    the expert in that same program: ``replay_physics_env_steps_per_s``,
-   ``expert6_physics_env_steps_per_s``, their time ratio ``replay_over_expert6`` and the
-   share of replayed episodes that end as in the loop (``replay_outcome_agreement``; the
-   two programs round differently and contacts amplify it). Both again with the solver's
+   ``expert6_physics_env_steps_per_s``, their time ratio ``replay_over_expert6`` and,
+   where S = T, the share of replayed episodes that end as in the loop
+   (``replay_outcome_agreement``; the two programs round differently and contacts amplify
+   it). Both again with the solver's
    early exit off (`exhaustive_solver`: every substep runs all ``opt.iterations``;
    ``*_all_iterations_*``; ``--no-exhaustive-solver`` skips them), the bound that a batch
    reaches when some episode is always in a hard contact; and with ``--replay-iterations
    N`` solver iterations (``*_iterN_*``; shipped: 5). Each records both outcome counts
    (``replay*_outcomes``, ``expert6*_outcomes``): fewer iterations are only a lever if the
-   expert still succeeds with them. The loop's breakdown then takes
-   its physics from the replay (``breakdown.physics_source``).
+   expert still succeeds with them. The loop's breakdown then takes its physics from the
+   replay, scaled from S to T steps (``breakdown.physics_source``).
 4. ``sequential``: one episode at a time in C MuJoCo (``mujoco.mj_step`` on the G0 scene of
    `envs.scene.make_model`), the numpy controller and observation of
    `benchmarks._cpu_reference`, and the policy as one jitted single-observation
@@ -368,6 +370,17 @@ class Bench:
     def env6(self):
         return self.env(CATALOGUE)
 
+    @property
+    def env8(self):
+        """G0..G5 (indices 0..5, as in `env6`) and the two grid grippers."""
+        from envs.grippers import GRIPPERS
+
+        grid = tuple(
+            dataclasses.replace(GRIPPERS["G0"], name=f"G0_tcp{round(t * 1000)}", tcp_offset=t)
+            for t in GRID_TCP_OFFSETS
+        )
+        return self.env(CATALOGUE + grid)
+
     def policy(self):
         """(config, params, normalizer, label) with K = NUM_INFERENCE_STEPS."""
         if self._policy is None:
@@ -571,13 +584,7 @@ def part_physics(bench: Bench, record: dict) -> None:
         record["physics_8grippers"] = None
         record["physics_8grippers_env_steps_per_s"] = None
         return
-    from envs.grippers import GRIPPERS
-
-    grid = tuple(
-        dataclasses.replace(GRIPPERS["G0"], name=f"G0_tcp{round(t * 1000)}", tcp_offset=t)
-        for t in GRID_TCP_OFFSETS
-    )
-    env8 = bench.env(CATALOGUE + grid)
+    env8 = bench.env8
     batch = max(small)
     r = _physics_run(bench, env8, batch, plan.steps)
     record["physics_8grippers"] = dict(batch=batch, grippers=[g.name for g in env8.grippers], **r)
@@ -743,7 +750,10 @@ def part_replay(bench: Bench, record: dict) -> None:
     n_chunks = bench.n_chunks
     t_steps = n_chunks * config.n_action_steps
     recorder = bench.loop_program(record_full=True)
-    env = bench.env6
+    # The 8-gripper model of part 1 (its indices 0..5 are the loop's G0..G5) over the physics
+    # part's horizon: where part 1 ran at this batch, its compiled program is reused.
+    env = bench.env8
+    steps = min(plan.steps, t_steps)
     envs_by_solver = {"": env}
     if plan.exhaustive_solver:
         envs_by_solver["_all_iterations"] = exhaustive_solver(env)
@@ -754,30 +764,31 @@ def part_replay(bench: Bench, record: dict) -> None:
         params, rngs, configs, switches = bench.loop_args(batch)
         t0 = time.perf_counter()
         loop = recorder(params, rngs, configs, switches)
-        actions = jax.block_until_ready(loop.actions)
+        actions = jax.block_until_ready(loop.actions[:, :steps])
         record_s = time.perf_counter() - t0
         resets = jax.vmap(lambda k: episode_keys_split(k)[0])(rngs)
         row = record["per_batch"].setdefault(str(batch), {})
         row["replay_record_first_call_s"] = record_s
         for suffix, solver_env in envs_by_solver.items():
-            run = make_scripted_rollout(solver_env, t_steps)
+            run = make_scripted_rollout(solver_env, steps)
             for name, use in (("replay", True), ("expert6", False)):
                 args = (resets, configs, actions, jnp.full((batch,), use))
                 timing, out = _timing(run, args, plan.repeats)
                 row[f"{name}_physics{suffix}_steady_s"] = timing["steady_s"]
-                row[f"{name}_physics{suffix}_env_steps_per_s"] = (
-                    batch * t_steps / timing["steady_s"]
-                )
+                row[f"{name}_physics{suffix}_env_steps_per_s"] = batch * steps / timing["steady_s"]
                 row[f"{name}{suffix}_outcomes"] = oc.count(np.asarray(out.outcome))
                 if name == "replay":
                     row[f"replay{suffix}_compile_s"] = timing["compile_s"]
-                    agree = np.asarray(out.outcome) == np.asarray(loop.outcome)
-                    row[f"replay{suffix}_outcome_agreement"] = float(agree.mean())
+                    if steps == t_steps:
+                        agree = np.asarray(out.outcome) == np.asarray(loop.outcome)
+                        row[f"replay{suffix}_outcome_agreement"] = float(agree.mean())
+        row["replay_steps"] = steps
         row["replay_over_expert6"] = (
             row["replay_physics_steady_s"] / row["expert6_physics_steady_s"]
         )
         if row.get("predict_dp_chunk_s") is not None:
-            row["breakdown"] = _breakdown(row, n_chunks, row["replay_physics_steady_s"], "replay")
+            physics = row["replay_physics_steady_s"] * t_steps / steps
+            row["breakdown"] = _breakdown(row, n_chunks, physics, "replay")
         bound = ""
         if plan.exhaustive_solver:
             bound = (
@@ -788,7 +799,7 @@ def part_replay(bench: Bench, record: dict) -> None:
         print(
             f"replay B={batch}: the loop's actions {row['replay_physics_env_steps_per_s']:,.0f}, "
             f"the expert's {row['expert6_physics_env_steps_per_s']:,.0f} env-steps/s{bound}; "
-            f"outcomes agree {row['replay_outcome_agreement']:.0%}",
+            f"{steps} of {t_steps} steps",
             flush=True,
         )
         if bench.save is not None:

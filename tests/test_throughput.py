@@ -94,10 +94,11 @@ def test_record_has_every_measure(record):
     ):
         assert _positive(row[key]), key
     assert "replay_physics_all_iterations_steady_s" not in row  # --no-exhaustive-solver
-    assert 0.0 <= row["replay_outcome_agreement"] <= 1.0
+    # It replays the physics part's STEPS of the loop's 8 through part 1's 8-gripper program.
+    assert row["replay_steps"] == STEPS and "replay_outcome_agreement" not in row
     assert sum(row["expert6_outcomes"].values()) == BATCH == sum(row["replay_outcomes"].values())
     assert breakdown["physics_source"] == "replay"
-    assert breakdown["physics_s"] == row["replay_physics_steady_s"]
+    assert breakdown["physics_s"] == pytest.approx(row["replay_physics_steady_s"] * 8 / STEPS)
     assert record["physics_8grippers"]["batch"] == BATCH
     assert len(record["physics_8grippers"]["grippers"]) == 8
     assert record["loop"]["steps_per_episode"] == 8

@@ -40,14 +40,14 @@ Parts:
    ``expert6_physics_env_steps_per_s``, their time ratio ``replay_over_expert6`` and,
    where S = T, the share of replayed episodes that end as in the loop
    (``replay_outcome_agreement``; the two programs round differently and contacts amplify
-   it). Both again with the solver's
-   early exit off (`exhaustive_solver`: every substep runs all ``opt.iterations``;
-   ``*_all_iterations_*``; ``--no-exhaustive-solver`` skips them), the bound that a batch
-   reaches when some episode is always in a hard contact; and with ``--replay-iterations
-   N`` solver iterations (``*_iterN_*``; shipped: 5). Each records both outcome counts
-   (``replay*_outcomes``, ``expert6*_outcomes``): fewer iterations are only a lever if the
-   expert still succeeds with them. The loop's breakdown then takes its physics from the
-   replay, scaled from S to T steps (``breakdown.physics_source``).
+   it). Both again with the solver's early exit off (`exhaustive_solver`: every substep
+   runs all ``opt.iterations``; ``*_all_iterations_*``; ``--no-exhaustive-solver`` skips
+   them), the bound that a batch reaches when some episode is always in a hard contact;
+   and with ``--replay-iterations N`` solver iterations (``*_iterN_*``; shipped: 5). Each
+   records both outcome counts (``replay*_outcomes``, ``expert6*_outcomes``): fewer
+   iterations are only a lever if the expert still succeeds with them. The loop's
+   breakdown then takes its physics from the replay, scaled from S to T steps
+   (``breakdown.physics_source``).
 4. ``sequential``: one episode at a time in C MuJoCo (``mujoco.mj_step`` on the G0 scene of
    `envs.scene.make_model`), the numpy controller and observation of
    `benchmarks._cpu_reference`, and the policy as one jitted single-observation
@@ -707,6 +707,8 @@ def solver_variant(env, *, tolerance: float | None = None, iterations: int | Non
     import jax
     import jax.numpy as jnp
 
+    if tolerance is None and iterations is None:
+        raise ValueError("solver_variant: give tolerance and/or iterations")
     opt, name = {}, ""
     if tolerance is not None:
         opt["tolerance"] = jnp.float32(tolerance)
@@ -732,9 +734,10 @@ def exhaustive_solver(env):
 
 def part_replay(bench: Bench, record: dict) -> None:
     """Physics on the loop's own trajectories: per batch, the loop (``record_full``) once,
-    then its executed actions replayed through the physics part's program
-    (`make_scripted_rollout` on the same 6-gripper batch and resets, decided episodes frozen
-    as in the loop) against the expert in the same program, each with the solver as shipped
+    then the first min(--steps, T) of its executed actions replayed through the physics
+    part's program (`make_scripted_rollout` on part 1's 8-gripper model, episodes on G0..G5
+    with the loop's resets, decided episodes frozen as in the loop) against the expert in
+    the same program, each with the solver as shipped
     and with every solver iteration run (`exhaustive_solver`), and with ``--replay-iterations``
     solver iterations if given; outcome counts of both for each solver."""
     import jax

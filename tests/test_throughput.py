@@ -185,6 +185,8 @@ def test_exhaustive_solver_is_its_own_environment():
     assert fewer.model_at(0).opt.iterations == 3 and env.model_at(0).opt.iterations == 5
     assert float(fewer.model_at(0).opt.tolerance) == float(env.model_at(0).opt.tolerance)
     assert len({env.signature, twin.signature, fewer.signature}) == 3
+    with pytest.raises(ValueError, match="tolerance and/or iterations"):
+        tp.solver_variant(env)
 
 
 def test_device_slug():

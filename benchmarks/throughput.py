@@ -769,6 +769,10 @@ def part_replay(bench: Bench, record: dict) -> None:
         loop = recorder(params, rngs, configs, switches)
         actions = jax.block_until_ready(loop.actions[:, :steps])
         record_s = time.perf_counter() - t0
+        # Through the host: the loop's output is committed to its device, and jit keys its
+        # executables by the arguments' shardings, so a committed array would compile part
+        # 1's program again (measured: 26 s of XLA compilation on CPU at batch 2).
+        actions = jnp.asarray(np.asarray(actions))
         resets = jax.vmap(lambda k: episode_keys_split(k)[0])(rngs)
         row = record["per_batch"].setdefault(str(batch), {})
         row["replay_record_first_call_s"] = record_s

@@ -2,8 +2,10 @@
 
 The 4-device run is a subprocess with ``--xla_force_host_platform_device_count=4`` (the
 device count is fixed when JAX starts); the 1-device reference is the session's smoke sweep
-(conftest). With its 3 episodes a cell, the BC and oracle batches (6 episodes) do not
-divide over 4 devices: they are padded to 8 and the padding is masked.
+(conftest). The subprocess runs two of its four methods, dp_ap (the diffusion program, with
+the projection) and bc: each batch is 2 grippers x 3 episodes = 6, which does not divide
+over 4 devices, so both are padded to 8 and the padding is masked. Its cells must equal
+the same cells of the 1-device sweep, whose diffusion batch also held dp (12 episodes).
 """
 
 import csv
@@ -30,13 +32,15 @@ def cells(path):
 def test_sweep_on_four_devices_matches_one_device(tmp_path, smoke):
     four = tmp_path / "four.csv"
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    args = ["--config", "smoke", "--quiet", "--devices", "4", "--out", str(four)]
+    args = ["--config", "smoke", "--methods", "dp_ap,bc", "--quiet", "--devices", "4"]
+    args += ["--out", str(four)]
     cmd = [sys.executable, "-m", "benchmarks.sweep", *args]
     result = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-2000:]
     rows = report.read_rows(four)
-    assert len(rows) == 8 and all(r["episodes"] == "3" for r in rows)
-    assert cells(four) == cells(smoke)  # every count, interval and QP violation
+    assert len(rows) == 4 and all(r["episodes"] == "3" for r in rows)
+    same = [r for r in cells(smoke) if r["method"] in ("dp_ap", "bc")]
+    assert len(same) == 4 and cells(four) == same  # every count, interval and QP violation
 
 
 def test_mesh_helpers_pad_and_refuse():

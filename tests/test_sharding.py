@@ -22,6 +22,7 @@ from benchmarks.sweep import main
 from dpadapt_jax import sharding
 
 REPO = Path(__file__).resolve().parents[1]
+FOUR_DEVICE_METHODS = ("dp_ap", "bc")  # the diffusion program with the QP, and BC
 
 
 def cells(path):
@@ -32,14 +33,15 @@ def cells(path):
 def test_sweep_on_four_devices_matches_one_device(tmp_path, smoke):
     four = tmp_path / "four.csv"
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    args = ["--config", "smoke", "--methods", "dp_ap,bc", "--quiet", "--devices", "4"]
+    methods = ",".join(FOUR_DEVICE_METHODS)
+    args = ["--config", "smoke", "--methods", methods, "--quiet", "--devices", "4"]
     args += ["--out", str(four)]
     cmd = [sys.executable, "-m", "benchmarks.sweep", *args]
     result = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-2000:]
     rows = report.read_rows(four)
     assert len(rows) == 4 and all(r["episodes"] == "3" for r in rows)
-    same = [r for r in cells(smoke) if r["method"] in ("dp_ap", "bc")]
+    same = [r for r in cells(smoke) if r["method"] in FOUR_DEVICE_METHODS]
     assert len(same) == 4 and cells(four) == same  # every count, interval and QP violation
 
 

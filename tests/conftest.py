@@ -7,6 +7,13 @@ The suite keeps one JAX persistent compilation cache in a fresh temporary folder
 own run (removed at the end): the same programs are compiled again by subprocesses and by
 runs that resume a killed one, and those compiles become cache reads. Nothing carries over
 from one run of the suite to the next. Set ``JAX_COMPILATION_CACHE_DIR`` to use another.
+
+Under pytest-xdist (``-n 2``, the README's command) each worker gets its own cache folder
+inside that one (JAX writes cache files without a lock, so two processes must not share a
+folder), and the tests are grouped so that no expensive fixture runs twice: a test file
+stays on one worker, and the files that share a session fixture (``smoke``,
+``tiny_push_policy``) form one group. The groups go out slowest first (`SLOW_FIRST`), so the
+workers finish close together.
 """
 
 import os
@@ -14,12 +21,14 @@ import shutil
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+_SESSION_CACHE = None  # the folder this process made, removed when its session ends
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # a plain run, or the xdist controller
     _SESSION_CACHE = tempfile.mkdtemp(prefix="dpadapt-jax-cache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _SESSION_CACHE  # inherited by subprocesses
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-else:
-    _SESSION_CACHE = None
+if "PYTEST_XDIST_WORKER" in os.environ:  # a worker: its own folder inside the run's
+    _base, _worker = os.environ["JAX_COMPILATION_CACHE_DIR"], os.environ["PYTEST_XDIST_WORKER"]
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.path.join(_base, _worker)
 
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -28,10 +37,31 @@ import pytest  # noqa: E402
 
 import envs  # noqa: E402,F401  (sets XLA_FLAGS before JAX creates its backend)
 
+# Session fixtures shared across files, and the groups that take longest (about 350 s,
+# 210 s and 130 s on 2 cores; the other files take 100 s or less).
+SHARED_FIXTURES = ("smoke", "tiny_push_policy")
+SLOW_FIRST = ("smoke", "test_throughput.py", "tiny_push_policy")
+
 
 def pytest_sessionfinish(session, exitstatus):
     if _SESSION_CACHE is not None:
         shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """One xdist group per file, merged where files share a session fixture; slow first."""
+    shared = {}
+    for item in items:
+        for name in SHARED_FIXTURES:
+            if name in item.fixturenames:
+                shared.setdefault(item.path.name, name)
+    group = {}
+    for item in items:
+        group[item] = shared.get(item.path.name, item.path.name)
+        item.add_marker(pytest.mark.xdist_group(group[item]))
+    if config.getoption("numprocesses", None):
+        rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+        items.sort(key=lambda item: rank.get(group[item], len(rank)))  # stable: keeps order
 
 
 def run_main(argv):

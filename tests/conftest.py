@@ -37,8 +37,9 @@ import pytest  # noqa: E402
 
 import envs  # noqa: E402,F401  (sets XLA_FLAGS before JAX creates its backend)
 
-# Session fixtures shared across files, and the groups that take longest (about 350 s,
-# 210 s and 130 s on 2 cores; the other files take 100 s or less).
+# Session fixtures shared across files, and the groups sent out first: the two slowest
+# fixtures of the suite (the smoke sweep, 140-200 s to set up on 2 cores; the throughput
+# record, 200-310 s), then the push policy's group, which holds two files.
 SHARED_FIXTURES = ("smoke", "tiny_push_policy")
 SLOW_FIRST = ("smoke", "test_throughput.py", "tiny_push_policy")
 

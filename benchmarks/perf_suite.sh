@@ -1,0 +1,74 @@
+#!/bin/bash
+# The GPU measurements of results/perf/ in three stages, each one device call:
+#
+#   LIMIT=560 bash benchmarks/perf_suite.sh A|B|C OUTDIR
+#
+# A: the full loop at 16,384 envs (on an H100 merged into a copy of the H100 record; on other
+#    cards with the sequential and threaded references and physics at the same batch), then
+#    the case-1 sweep (H100) or physics with XLA's triton GEMM flag (other cards).
+# B: the sweep or the triton flag (whichever A did not run), physics with the edge-capsule
+#    pads, the roofline on the card.
+# C: the replay of the loop's actions at 4,096, physics at 256, 1,024 and 4,096 (the plot).
+#
+# Each part is capped (and the whole stage by LIMIT seconds); its log and JSON go to
+# OUTDIR/r/ and OUTDIR/perf.tgz is repacked after each part, so a stage cut short keeps
+# what finished.
+set -u
+export PYTHONUNBUFFERED=1
+STAGE=${1:?stage A, B or C}; OUTDIR=${2:?output directory}
+[[ $STAGE == [ABC] ]] || { echo "perf_suite.sh: stage must be A, B or C, got '$STAGE'" >&2; exit 2; }
+START=$(date +%s); LIMIT=${LIMIT:-540}
+R=$OUTDIR/r; mkdir -p "$R"
+{ nvidia-smi --query-gpu=name,clocks.sm,clocks.mem,memory.total --format=csv
+  python3 -c "import jax, mujoco; print(jax.__version__, mujoco.__version__, jax.devices())"
+} > "$R/card.txt" 2>&1
+CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
+echo "card: ${CARD:-none}, stage $STAGE"
+pack() { tar czf "$OUTDIR/perf.tgz" -C "$OUTDIR" r; }
+part() {  # part NAME CAP_S CMD...
+  local name=$1 cap=$2; shift 2
+  local rem=$((LIMIT - ($(date +%s) - START) - 15))
+  ((cap > rem)) && cap=$rem
+  if ((cap < 40)); then echo "skip $name ($rem s left)" | tee -a "$R/skipped.txt"; return; fi
+  echo "== $name (cap $cap s) $(date -u +%T)"
+  local t0=$(date +%s)
+  timeout -k 5 "$cap" "$@" > "$R/$name.log" 2>&1
+  echo "rc=$? wall=$(($(date +%s) - t0))" >> "$R/$name.log"
+  tail -25 "$R/$name.log"
+  pack
+}
+TP="python3 -m benchmarks.throughput"
+TRITON=--xla_gpu_triton_gemm_any=true
+case $STAGE in
+A)
+  if [[ $CARD == *H100* ]]; then
+    cp results/perf/nvidia-h100-80gb-hbm3.json "$R/dev.json"
+    part loop16k 230 $TP --batch 16384 --parts loop --repeats 1 --out "$R/dev.json" --merge
+    part sweep 330 $TP --parts sweep --out "$R/sweep.json"
+  else
+    part loop16k 260 $TP --batch 16384 --parts loop,sequential,threaded \
+      --sequential-episodes 1 --repeats 1 --out "$R/dev.json"
+    part physics16k 150 $TP --batch 16384 --parts physics --repeats 2 --out "$R/dev.json" --merge
+    XLA_FLAGS=$TRITON part triton16k 150 $TP --batch 16384 --parts physics --repeats 2 \
+      --out "$R/physics_box_triton.json"
+  fi
+  ;;
+B)
+  if [[ $CARD == *H100* ]]; then
+    XLA_FLAGS=$TRITON part triton16k 150 $TP --batch 16384 --parts physics --repeats 2 \
+      --out "$R/physics_box_triton.json"
+  else
+    part sweep 330 $TP --parts sweep --out "$R/sweep.json"
+  fi
+  part edge16k 150 $TP --batch 16384 --parts physics --repeats 2 --pad-contact edge \
+    --out "$R/physics_edge.json"
+  part roofline 120 python3 -m benchmarks.roofline --out "$R/roofline.json"
+  ;;
+C)
+  part replay4k 220 $TP --batch 4096 --parts replay --repeats 1 --out "$R/replay.json"
+  part physics_small 250 $TP --batch 256,1024,4096 --parts physics --repeats 2 \
+    --out "$R/physics_small.json"
+  ;;
+esac
+pack
+echo "done in $(($(date +%s) - START)) s"

@@ -12,18 +12,23 @@
 #
 # Each part is capped (and the whole stage by LIMIT seconds); its log and JSON go to
 # OUTDIR/r/ and OUTDIR/perf.tgz is repacked after each part, so a stage cut short keeps
-# what finished.
+# what finished. A part that fails or runs past its cap makes the stage exit 1 (its log says
+# why); the later parts still run.
 set -u
 export PYTHONUNBUFFERED=1
 STAGE=${1:?stage A, B or C}; OUTDIR=${2:?output directory}
 [[ $STAGE == [ABC] ]] || { echo "perf_suite.sh: stage must be A, B or C, got '$STAGE'" >&2; exit 2; }
-START=$(date +%s); LIMIT=${LIMIT:-540}
+LIMIT=${LIMIT:-540}
+[[ $LIMIT =~ ^[0-9]+$ ]] && ((LIMIT >= 60 && LIMIT <= 86400)) ||
+  { echo "perf_suite.sh: LIMIT=$LIMIT: allowed an integer in [60, 86400] (seconds)" >&2; exit 2; }
+START=$(date +%s)
 R=$OUTDIR/r; mkdir -p "$R"
 { nvidia-smi --query-gpu=name,clocks.sm,clocks.mem,memory.total --format=csv
   python3 -c "import jax, mujoco; print(jax.__version__, mujoco.__version__, jax.devices())"
 } > "$R/card.txt" 2>&1
 CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
 echo "card: ${CARD:-none}, stage $STAGE"
+FAILED=""
 pack() { tar czf "$OUTDIR/perf.tgz" -C "$OUTDIR" r; }
 part() {  # part NAME CAP_S CMD...
   local name=$1 cap=$2; shift 2
@@ -33,33 +38,33 @@ part() {  # part NAME CAP_S CMD...
   echo "== $name (cap $cap s) $(date -u +%T)"
   local t0=$(date +%s)
   timeout -k 5 "$cap" "$@" > "$R/$name.log" 2>&1
-  echo "rc=$? wall=$(($(date +%s) - t0))" >> "$R/$name.log"
+  local rc=$?
+  echo "rc=$rc wall=$(($(date +%s) - t0))" >> "$R/$name.log"
+  ((rc == 0)) || FAILED+=" $name"
   tail -25 "$R/$name.log"
   pack
 }
 TP="python3 -m benchmarks.throughput"
-TRITON=--xla_gpu_triton_gemm_any=true
+sweep() { part sweep 330 $TP --parts sweep --out "$R/sweep.json"; }
+triton() {
+  XLA_FLAGS=--xla_gpu_triton_gemm_any=true part triton16k 150 $TP --batch 16384 \
+    --parts physics --repeats 2 --out "$R/physics_box_triton.json"
+}
 case $STAGE in
 A)
   if [[ $CARD == *H100* ]]; then
     cp results/perf/nvidia-h100-80gb-hbm3.json "$R/dev.json"
     part loop16k 230 $TP --batch 16384 --parts loop --repeats 1 --out "$R/dev.json" --merge
-    part sweep 330 $TP --parts sweep --out "$R/sweep.json"
+    sweep
   else
     part loop16k 260 $TP --batch 16384 --parts loop,sequential,threaded \
       --sequential-episodes 1 --repeats 1 --out "$R/dev.json"
     part physics16k 150 $TP --batch 16384 --parts physics --repeats 2 --out "$R/dev.json" --merge
-    XLA_FLAGS=$TRITON part triton16k 150 $TP --batch 16384 --parts physics --repeats 2 \
-      --out "$R/physics_box_triton.json"
+    triton
   fi
   ;;
 B)
-  if [[ $CARD == *H100* ]]; then
-    XLA_FLAGS=$TRITON part triton16k 150 $TP --batch 16384 --parts physics --repeats 2 \
-      --out "$R/physics_box_triton.json"
-  else
-    part sweep 330 $TP --parts sweep --out "$R/sweep.json"
-  fi
+  if [[ $CARD == *H100* ]]; then triton; else sweep; fi
   part edge16k 150 $TP --batch 16384 --parts physics --repeats 2 --pad-contact edge \
     --out "$R/physics_edge.json"
   part roofline 120 python3 -m benchmarks.roofline --out "$R/roofline.json"
@@ -72,3 +77,4 @@ C)
 esac
 pack
 echo "done in $(($(date +%s) - START)) s"
+[[ -z $FAILED ]] || { echo "perf_suite.sh: parts that failed or ran out of time:$FAILED" >&2; exit 1; }

@@ -16,6 +16,7 @@ stays on one worker, and the files that share a session fixture (``smoke``,
 workers finish close together.
 """
 
+import math
 import os
 import shutil
 import tempfile
@@ -63,6 +64,11 @@ def pytest_collection_modifyitems(config, items):
     if config.getoption("numprocesses", None):
         rank = {name: i for i, name in enumerate(SLOW_FIRST)}
         items.sort(key=lambda item: rank.get(group[item], len(rank)))  # stable: keeps order
+
+
+def positive(value) -> bool:
+    """A finite, positive int or float (a measured rate or time in a written record)."""
+    return isinstance(value, int | float) and math.isfinite(value) and value > 0
 
 
 def run_main(argv):

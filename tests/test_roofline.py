@@ -1,20 +1,15 @@
 """`benchmarks.roofline`: its input checks, the device rates and floors, and the
 counting-only solver with its loops written out."""
 
-import math
-
 import jax
 import mujoco
 import numpy as np
 import pytest
+from conftest import positive
 from mujoco.mjx._src import solver
 
 from benchmarks import roofline
 from envs.scene import scene_mjcf
-
-
-def _positive(value) -> bool:
-    return isinstance(value, int | float) and math.isfinite(value) and value > 0
 
 
 def test_roofline_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
@@ -36,7 +31,7 @@ def test_roofline_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
 def test_roofline_rates_and_floors():
     rates = roofline.measure_rates(64)
     for key in ("matmul_flops_per_s_default", "matmul_flops_per_s_highest", "memory_bytes_per_s"):
-        assert _positive(rates[key]), key
+        assert positive(rates[key]), key
     work = dict(
         rates,
         denoiser_flops_per_episode=2e9,

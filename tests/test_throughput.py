@@ -7,12 +7,12 @@ physics program (`make_scripted_rollout` caches it by environment signature and 
 """
 
 import json
-import math
 
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import positive
 
 import envs
 from benchmarks import _cpu_reference as ref
@@ -43,10 +43,6 @@ ARGS = [
 ]
 
 
-def _positive(value) -> bool:
-    return isinstance(value, int | float) and math.isfinite(value) and value > 0
-
-
 @pytest.fixture(scope="module")
 def record(tmp_path_factory):
     out = tmp_path_factory.mktemp("perf") / "cpu.json"
@@ -58,7 +54,7 @@ def record(tmp_path_factory):
 def test_record_has_every_measure(record):
     for key in ("device", "jax_version", "mujoco_version", "command", "policy"):
         assert record[key], key
-    assert _positive(record["host_cpus"])
+    assert positive(record["host_cpus"])
     row = record["per_batch"][str(BATCH)]
     for key in (
         "physics_steps_per_s",
@@ -70,11 +66,11 @@ def test_record_has_every_measure(record):
         "predict_dp_chunk_s",
         "predict_dp_ap_chunk_s",
     ):
-        assert _positive(row[key]), key
+        assert positive(row[key]), key
     assert row["physics_steps_per_s"] == pytest.approx(20 * row["physics_env_steps_per_s"])
     breakdown = row["breakdown"]
     for key in ("denoiser_s", "physics_s", "denoiser_fraction", "physics_fraction"):
-        assert _positive(breakdown[key]), key
+        assert positive(breakdown[key]), key
     assert breakdown["projection_s"] >= 0
     fractions = [breakdown[k] for k in ("denoiser_fraction", "projection_fraction")]
     assert sum(fractions) + breakdown["physics_fraction"] == pytest.approx(1.0)
@@ -84,7 +80,7 @@ def test_record_has_every_measure(record):
         "threaded_peer_episodes_per_s",
         "threaded_threads",
     ):
-        assert _positive(record[key]), key
+        assert positive(record[key]), key
     # The replay part: the loop's actions and the expert through one physics program (the
     # every-iteration bound is skipped here: one compile less); the breakdown uses the replay.
     for key in (
@@ -92,7 +88,7 @@ def test_record_has_every_measure(record):
         "expert6_physics_env_steps_per_s",
         "replay_over_expert6",
     ):
-        assert _positive(row[key]), key
+        assert positive(row[key]), key
     assert "replay_physics_all_iterations_steady_s" not in row  # --no-exhaustive-solver
     # It replays the physics part's STEPS of the loop's 8 through part 1's 8-gripper program.
     assert row["replay_steps"] == STEPS and "replay_outcome_agreement" not in row

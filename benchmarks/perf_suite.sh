@@ -12,8 +12,8 @@
 #
 # Each part is capped (and the whole stage by LIMIT seconds); its log and JSON go to
 # OUTDIR/r/ and OUTDIR/perf.tgz is repacked after each part, so a stage cut short keeps
-# what finished. A part that fails or runs past its cap makes the stage exit 1 (its log says
-# why); the later parts still run.
+# what finished. A part that fails, runs past its cap or is skipped for lack of time makes
+# the stage exit 1 (its log or skipped.txt says why); the later parts still run.
 set -u
 export PYTHONUNBUFFERED=1
 STAGE=${1:?stage A, B or C}; OUTDIR=${2:?output directory}
@@ -34,7 +34,9 @@ part() {  # part NAME CAP_S CMD...
   local name=$1 cap=$2; shift 2
   local rem=$((LIMIT - ($(date +%s) - START) - 15))
   ((cap > rem)) && cap=$rem
-  if ((cap < 40)); then echo "skip $name ($rem s left)" | tee -a "$R/skipped.txt"; return; fi
+  if ((cap < 40)); then
+    echo "skip $name ($rem s left)" | tee -a "$R/skipped.txt"; FAILED+=" $name(skipped)"; return
+  fi
   echo "== $name (cap $cap s) $(date -u +%T)"
   local t0=$(date +%s)
   timeout -k 5 "$cap" "$@" > "$R/$name.log" 2>&1
@@ -77,4 +79,4 @@ C)
 esac
 pack
 echo "done in $(($(date +%s) - START)) s"
-[[ -z $FAILED ]] || { echo "perf_suite.sh: parts that failed or ran out of time:$FAILED" >&2; exit 1; }
+[[ -z $FAILED ]] || { echo "perf_suite.sh: parts that failed, ran out of time or were skipped:$FAILED" >&2; exit 1; }

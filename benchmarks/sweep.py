@@ -10,7 +10,9 @@
 
 Every episode of every cell runs inside compiled programs (`dpadapt_jax.rollout`): the
 diffusion methods share one program (methods are traced switches), ``bc`` runs its network
-in the same loop, ``oracle`` runs the task's scripted expert with the true geometry. Episode
+in the same loop, ``oracle`` runs the task's scripted expert with the true geometry. With
+``--compile-jobs 2`` or ``3`` the programs compile side by side in threads before the first
+batch. Episode
 e of every cell uses the same key (``episode_keys(seed, e)``): the same initial state and
 noise for every method and gripper (common random numbers), and a cell's result does not
 depend on which other cells share its batch. Batches have a fixed size per program, so a
@@ -98,6 +100,7 @@ class Spec:
     bc_checkpoint: Path | None
     out: Path
     devices: int = 1
+    compile_jobs: int = 1  # programs compiled side by side before the first batch
 
     def options(self) -> dict:
         """Task config overrides."""
@@ -166,6 +169,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--coordinator", help="multi-host: jax.distributed coordinator host:port")
     p.add_argument("--num-processes", type=int, help="multi-host: number of processes")
     p.add_argument("--process-id", type=int, help="multi-host: this process's id")
+    p.add_argument(
+        "--compile-jobs",
+        type=int,
+        default=1,
+        help="programs (diffusion, bc, oracle) compiled side by side in threads before the "
+        "first batch (default 1: each compiles at its first batch)",
+    )
     p.add_argument("--out", default=str(DEFAULT_OUT), help="CSV path (.md and .png beside it)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
@@ -312,6 +322,8 @@ def build_spec(args: argparse.Namespace) -> Spec:
         value = v[name]
         if value is not None and not low <= value <= high:
             raise ValueError(f"--{name}={value} is out of range: allowed [{low}, {high}]")
+    if not 1 <= args.compile_jobs <= 3:
+        raise ValueError(f"--compile-jobs={args.compile_jobs} is out of range: allowed [1, 3]")
     if not 0 <= v["seed"] < 2**31:
         raise ValueError(f"--seed={v['seed']} is out of range: allowed [0, 2**31 - 1]")
     if v["max_steps"] is not None and not 1 <= v["max_steps"] <= 10_000:
@@ -359,6 +371,7 @@ def build_spec(args: argparse.Namespace) -> Spec:
         bc_checkpoint=bc_ckpt,
         out=out,
         devices=devices,
+        compile_jobs=args.compile_jobs,
     )
     _check_existing(spec)
     return spec
@@ -494,8 +507,8 @@ class _Runner:
 
         return me.get_method(method).kind
 
-    def run(self, kind: str, cells: list[Cell], episodes: list[int], batch: int):
-        """Outcomes [n] and QP violations [n] (nan: no QP) of the (cell, episode) pairs."""
+    def _inputs(self, kind: str, cells: list[Cell], episodes: list[int], batch: int):
+        """(program, its arguments) for a batch of (cell, episode) pairs padded to ``batch``."""
         import jax
         import numpy as np
 
@@ -504,8 +517,7 @@ class _Runner:
         from envs.tasks.base import ACTION_SIZE
         from envs.tasks.rollout import episode_keys, make_scripted_rollout
 
-        n = len(cells)
-        pad = batch - n
+        pad = batch - len(cells)
         cells = cells + [cells[0]] * pad
         episodes = episodes + [episodes[0]] * pad
         keys = np.asarray(episode_keys(self.spec.seed, 0, max(episodes) + 1))[episodes]
@@ -516,15 +528,64 @@ class _Runner:
             reset_keys = jax.vmap(lambda k: ro.episode_keys_split(k)[0])(keys)  # as the policies'
             replay = np.zeros((batch, steps, ACTION_SIZE), np.float32)
             replay, use = sharding.shard_batch((replay, np.zeros((batch,), bool)), self.mesh)
-            out = make_scripted_rollout(self.env)(reset_keys, configs, replay, use)  # cached
-            outcome = sharding.gather(out.outcome)[:n]
-            return outcome, np.full(n, np.nan)
+            return make_scripted_rollout(self.env), (reset_keys, configs, replay, use)  # cached
         config, params, run = self.policies[kind]
         names = [c.method if kind == "diffusion" else "bc" for c in cells]
         switches = sharding.shard_batch(
             ro.mixed_batch(names, config.num_inference_steps), self.mesh
         )
-        out = run(params, keys, configs, switches)
+        return run, (params, keys, configs, switches)
+
+    def compile(self, batches: dict[str, tuple[Cell, int]], jobs: int) -> dict[str, float]:
+        """Compile the program of each kind ({kind: (a cell of it, batch)}) ahead of `run`,
+        ``jobs`` at a time; {kind: seconds}. XLA compiles without holding the GIL, so the
+        sweep's programs (diffusion, bc, oracle) compile side by side; `run` then finds them
+        in JAX's cache. Threads are daemons: an interrupt does not wait for a compile."""
+        import queue
+        import threading
+
+        todo: queue.Queue = queue.Queue()
+        for item in batches.items():
+            todo.put(item)
+        seconds: dict[str, float] = {}
+        errors: list[BaseException] = []
+
+        def work():
+            while True:
+                try:
+                    kind, (cell, batch) = todo.get_nowait()
+                except queue.Empty:
+                    return
+                t0 = time.perf_counter()
+                try:
+                    program, args = self._inputs(kind, [cell], [0], batch)
+                    program.lower(*args).compile()
+                except BaseException as err:  # re-raised in the caller's thread
+                    errors.append(err)
+                    return
+                seconds[kind] = time.perf_counter() - t0
+
+        threads = [threading.Thread(target=work, daemon=True) for _ in range(jobs)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            while t.is_alive():  # join in slices: Ctrl-C stays responsive
+                t.join(0.5)
+        if errors:
+            raise errors[0]
+        return seconds
+
+    def run(self, kind: str, cells: list[Cell], episodes: list[int], batch: int):
+        """Outcomes [n] and QP violations [n] (nan: no QP) of the (cell, episode) pairs."""
+        import numpy as np
+
+        from dpadapt_jax import sharding
+
+        n = len(cells)
+        program, args = self._inputs(kind, cells, episodes, batch)
+        out = program(*args)
+        if kind == "oracle":
+            return sharding.gather(out.outcome)[:n], np.full(n, np.nan)
         outcome, projections, violation = sharding.gather(
             (out.outcome, out.stats.num_projections, out.stats.qp_max_violation)
         )
@@ -631,14 +692,26 @@ def run_sweep(spec: Spec, log=print) -> list[dict]:
         f"{len(todo)} of {len(all_cells)} cells to run, {spec.episodes} episodes each, on "
         f"{meta['device']} ({time.perf_counter() - t_build:.1f} s to build the scene)"
     )
+    plan = {}  # kind -> (batch, its pairs left to run)
     for kind in ("diffusion", "bc", "oracle"):
         kind_cells = [c for c in all_cells if runner.kind(c.method) == kind]
-        if not kind_cells:
-            continue
-        batch = batch_size(len(kind_cells) * spec.episodes, spec.batch, spec.devices)
         pairs = [
             (c, e) for c in todo if runner.kind(c.method) == kind for e in range(spec.episodes)
         ]
+        if pairs:
+            batch = batch_size(len(kind_cells) * spec.episodes, spec.batch, spec.devices)
+            plan[kind] = (batch, pairs)
+    compile_s: dict[str, float] = {}  # added to the first batch's wall (as if compiled there)
+    if spec.compile_jobs > 1 and len(plan) > 1:
+        t0 = time.perf_counter()
+        jobs = min(spec.compile_jobs, len(plan))
+        compile_s = runner.compile({k: (p[0][0], b) for k, (b, p) in plan.items()}, jobs)
+        each = ", ".join(f"{k} {t:.1f} s" for k, t in compile_s.items())
+        log(
+            f"compiled {len(plan)} programs, {jobs} at a time, in "
+            f"{time.perf_counter() - t0:.1f} s ({each})"
+        )
+    for kind, (batch, pairs) in plan.items():
         outcomes: dict[Cell, list] = {}
         violations: dict[Cell, list] = {}
         walls: dict[Cell, float] = {}
@@ -646,7 +719,7 @@ def run_sweep(spec: Spec, log=print) -> list[dict]:
             chunk = pairs[start : start + batch]
             t0 = time.perf_counter()
             out, viol = runner.run(kind, [c for c, _ in chunk], [e for _, e in chunk], batch)
-            wall = time.perf_counter() - t0
+            wall = time.perf_counter() - t0 + compile_s.pop(kind, 0.0)
             for i, (c, _) in enumerate(chunk):
                 outcomes.setdefault(c, []).append(out[i])
                 violations.setdefault(c, []).append(viol[i])

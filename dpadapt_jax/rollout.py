@@ -216,7 +216,8 @@ def make_policy_rollout(
 
     ``run`` returns a `PolicyRollout`; ``run.traces()`` counts how often the program was
     traced (a retrace means a recompile). Method switches / contexts are data: swapping
-    them does not retrace.
+    them does not retrace. ``run.lower(...)`` (same arguments) is the program's
+    ``jax.jit(...).lower``: compiling it ahead fills the cache that ``run`` then calls.
     """
     if not (isinstance(n_chunks, int) and n_chunks >= 1):
         raise ValueError(f"n_chunks={n_chunks!r}: allowed integers >= 1")
@@ -234,7 +235,7 @@ def make_policy_rollout(
         raise ValueError(f"table must have a leading axis of G = {n_grippers} grippers")
     core = _program(env, policy_config, n_chunks, layout, settings, record_z, record_full)
 
-    def run(params, rngs, configs, switches, contexts=None) -> PolicyRollout:
+    def inputs(params, rngs, configs, switches, contexts):
         configs = jnp.asarray(configs, jnp.int32)
         batch = configs.shape[0]
         if rngs.shape[0] != batch or switches.adapt.shape != (batch,):
@@ -242,11 +243,16 @@ def make_policy_rollout(
                 f"rngs {rngs.shape}, configs {configs.shape} and switches.adapt "
                 f"{switches.adapt.shape} must share the batch size"
             )
-        return core(
-            params, normalizer, table, jnp.float32(width), rngs, configs, switches, contexts
-        )
+        return params, normalizer, table, jnp.float32(width), rngs, configs, switches, contexts
+
+    def run(params, rngs, configs, switches, contexts=None) -> PolicyRollout:
+        return core(*inputs(params, rngs, configs, switches, contexts))
+
+    def lower(params, rngs, configs, switches, contexts=None):
+        return core.lower(*inputs(params, rngs, configs, switches, contexts))
 
     run.traces = core.traces
+    run.lower = lower
     run.n_steps = n_chunks * policy_config.n_action_steps
     return run
 
@@ -320,7 +326,7 @@ def _program(env, config, n_chunks, layout, settings, record_z, record_full):
             target=steps(target),
         )
 
-    def program(params, normalizer, table, width, rngs, configs, switches, contexts):
+    def policy_rollout(params, normalizer, table, width, rngs, configs, switches, contexts):
         count[0] += 1
         if contexts is None:
             contexts = jax.tree_util.tree_map(lambda x: x[configs], table)
@@ -328,12 +334,13 @@ def _program(env, config, n_chunks, layout, settings, record_z, record_full):
             params, normalizer, width, rngs, configs, switches, contexts
         )
 
-    jitted = jax.jit(program)
+    jitted = jax.jit(policy_rollout)  # the name XLA's compile logs and events carry
 
     def core(*args):
         return jitted(*args)
 
     core.traces = lambda: count[0]
+    core.lower = jitted.lower
     if len(_PROGRAMS) >= _MAX_PROGRAMS:
         _PROGRAMS.pop(next(iter(_PROGRAMS)))
     _PROGRAMS[key] = core

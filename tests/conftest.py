@@ -81,12 +81,38 @@ def run_main(argv):
         return exit_.code
 
 
+COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+SMOKE_LOG: list[str] = []  # the smoke sweep's progress lines, and "compile NAME" for each compile
+
+
 @pytest.fixture(scope="session")
 def smoke(tmp_path_factory):
-    """The CSV of one uninterrupted ``--config smoke`` sweep on the shipped policies."""
+    """The CSV of one uninterrupted ``--config smoke`` sweep on the shipped policies, its
+    three programs compiled side by side (``--compile-jobs 3``; the other runs of test_sweep
+    compile each at its first batch and must give the same CSV).
+
+    Its progress lines and, in order among them, one ``compile NAME`` line for each
+    program XLA compiled (or read from the cache) go to `SMOKE_LOG`."""
+    import contextlib
+    import io
+
+    import jax
+
     out = tmp_path_factory.mktemp("sweep") / "smoke.csv"
+    stream = io.StringIO()
+
+    def on_compile(event, seconds, **kwargs):
+        if event == COMPILE_EVENT:
+            print(f"compile {kwargs.get('fun_name')}", file=stream)
+
     t0 = time.perf_counter()
-    assert run_main(["--config", "smoke", "--out", out, "--quiet"]) == 0
+    jax.monitoring.register_event_duration_secs_listener(on_compile)
+    try:
+        with contextlib.redirect_stderr(stream):
+            assert run_main(["--config", "smoke", "--compile-jobs", 3, "--out", out]) == 0
+    finally:
+        jax.monitoring.unregister_event_duration_listener(on_compile)
+        SMOKE_LOG[:] = stream.getvalue().splitlines()
     print(f"\nsmoke sweep: {time.perf_counter() - t0:.1f} s")
     return out
 

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import run_main
+from conftest import SMOKE_LOG, run_main
 
 from benchmarks import report, sweep
 from benchmarks.sweep import parse_grid
@@ -46,6 +46,18 @@ def test_smoke_sweep_writes_a_valid_csv_table_and_plot(smoke):
     md, png = report.side_paths(smoke)
     assert "| dp_ap |" in md.read_text()
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_programs_compile_side_by_side_before_the_first_batch(smoke):
+    # diffusion and bc are two programs of `make_policy_rollout`, oracle one scripted one
+    (i,) = [i for i, line in enumerate(SMOKE_LOG) if line.startswith("compiled 3 programs")]
+    assert "3 at a time" in SMOKE_LOG[i], SMOKE_LOG[i]
+    ahead, after = SMOKE_LOG[:i], SMOKE_LOG[i + 1 :]
+    assert ahead.count("compile jit(policy_rollout)") == 2, ahead
+    assert ahead.count("compile jit(scripted_rollout)") == 1, ahead
+    # the batches found them compiled: no rollout program compiles again
+    assert not [line for line in after if line.endswith("_rollout)")], after
+    assert sum(line.startswith(("diffusion:", "bc:", "oracle:")) for line in after) == 3
 
 
 def test_rerun_skips_finished_cells_and_same_seed_is_identical(smoke, tmp_path, capsys):
@@ -130,6 +142,7 @@ BAD_INPUT = {
     "start pose on push": (["--task", "push", "--start-pose", "tcp"], "push starts with the"),
     "unknown pad contact": (["--pad-contact", "disc"], "--pad-contact 'disc' is unknown; known:"),
     "unknown config": (["--config", "huge"], "unknown --config 'huge'"),
+    "compile jobs": (["--compile-jobs", "4"], "--compile-jobs=4 is out of range: allowed [1, 3]"),
 }
 
 

@@ -53,7 +53,7 @@ def make_scripted_rollout(
     (default ``env.max_steps``). With ``run_on`` the physics of a decided episode keeps
     running (`Task.step` with ``freeze=False``; outcomes stay latched). Environments with
     equal `Task.signature` share the compiled program (a bounded cache of the last
-    `_MAX_PROGRAMS`).
+    `_MAX_PROGRAMS`). ``run.lower(...)`` (same arguments) is its ``jax.jit(...).lower``.
     """
     n_steps = env.max_steps if n_steps is None else int(n_steps)
     run_on = bool(run_on)
@@ -73,12 +73,24 @@ def make_scripted_rollout(
         length = jnp.where(done >= 0, done + 1, n_steps)
         return Rollout(obs, action, oc.classify(final.metrics.outcome), length, final)
 
-    run = jax.jit(batched(episode))
+    def scripted_rollout(rngs, configs, replay, use_replay):  # the name compile logs carry
+        return batched(episode)(rngs, configs, replay, use_replay)
 
-    def checked(rngs, configs, replay, use_replay):
+    run = jax.jit(scripted_rollout)
+
+    def check(replay):
         if replay.shape[1:] != (n_steps, ACTION_SIZE):
             raise ValueError(f"replay has shape {replay.shape}, expected [B, {n_steps}, 7]")
+
+    def checked(rngs, configs, replay, use_replay):
+        check(replay)
         return run(rngs, configs, replay, use_replay)
+
+    def lower(rngs, configs, replay, use_replay):
+        check(replay)
+        return run.lower(rngs, configs, replay, use_replay)
+
+    checked.lower = lower
 
     if len(_PROGRAMS) >= _MAX_PROGRAMS:
         _PROGRAMS.pop(next(iter(_PROGRAMS)))

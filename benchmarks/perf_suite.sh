@@ -1,7 +1,7 @@
 #!/bin/bash
 # The GPU measurements of results/perf/ in three stages, each one device call:
 #
-#   LIMIT=560 bash benchmarks/perf_suite.sh A|B|C|D OUTDIR
+#   LIMIT=560 bash benchmarks/perf_suite.sh A|B|C OUTDIR
 #
 # A: the full loop at 16,384 envs (on an H100 merged into a copy of the H100 record; on other
 #    cards with the sequential and threaded references and physics at the same batch), then
@@ -9,8 +9,6 @@
 # B: the sweep or the triton flag (whichever A did not run), physics with the edge-capsule
 #    pads, the roofline on the card.
 # C: the replay of the loop's actions at 4,096, physics at 256, 1,024 and 4,096 (the plot).
-# D: the case-1 sweep with its three programs compiled side by side (--compile-jobs 3),
-#    then as shipped (one after another) in the same call: the baseline on the same card.
 #
 # Each part is capped (and the whole stage by LIMIT seconds); its log and JSON go to
 # OUTDIR/r/ and OUTDIR/perf.tgz is repacked after each part, so a stage cut short keeps
@@ -18,8 +16,8 @@
 # the stage exit 1 (its log or skipped.txt says why); the later parts still run.
 set -u
 export PYTHONUNBUFFERED=1
-STAGE=${1:?stage A, B, C or D}; OUTDIR=${2:?output directory}
-[[ $STAGE == [ABCD] ]] || { echo "perf_suite.sh: stage must be A, B, C or D, got '$STAGE'" >&2; exit 2; }
+STAGE=${1:?stage A, B or C}; OUTDIR=${2:?output directory}
+[[ $STAGE == [ABC] ]] || { echo "perf_suite.sh: stage must be A, B or C, got '$STAGE'" >&2; exit 2; }
 LIMIT=${LIMIT:-540}
 [[ $LIMIT =~ ^[0-9]+$ ]] && ((LIMIT >= 60 && LIMIT <= 86400)) ||
   { echo "perf_suite.sh: LIMIT=$LIMIT: allowed an integer in [60, 86400] (seconds)" >&2; exit 2; }
@@ -49,11 +47,7 @@ part() {  # part NAME CAP_S CMD...
   pack
 }
 TP="python3 -m benchmarks.throughput"
-sweep() {  # sweep [COMPILE_JOBS [CAP_S]]
-  local jobs=${1:-1}
-  part "sweep_jobs$jobs" "${2:-330}" $TP --parts sweep --sweep-compile-jobs "$jobs" \
-    --out "$R/sweep_jobs$jobs.json"
-}
+sweep() { part sweep 330 $TP --parts sweep --out "$R/sweep.json"; }
 triton() {
   XLA_FLAGS=--xla_gpu_triton_gemm_any=true part triton16k 150 $TP --batch 16384 \
     --parts physics --repeats 2 --out "$R/physics_box_triton.json"
@@ -81,10 +75,6 @@ C)
   part replay4k 220 $TP --batch 4096 --parts replay --repeats 1 --out "$R/replay.json"
   part physics_small 250 $TP --batch 256,1024,4096 --parts physics --repeats 2 \
     --out "$R/physics_small.json"
-  ;;
-D)
-  sweep 3 240
-  sweep 1 330
   ;;
 esac
 pack

@@ -8,11 +8,10 @@
         --methods dp,dp_adapt,dp_proj,dp_ap --episodes 100 --out results/sweeps/heatmap.csv
     python -m benchmarks.sweep --config smoke       # the CI configuration
 
-Every episode of every cell runs inside compiled programs (`dpadapt_jax.rollout`): the
-diffusion methods share one program (methods are traced switches), ``bc`` runs its network
-in the same loop, ``oracle`` runs the task's scripted expert with the true geometry. With
-``--compile-jobs 2`` or ``3`` the programs compile side by side in threads before the first
-batch. Episode
+Every episode of every cell runs inside one compiled program (`dpadapt_jax.rollout.
+make_mixed_rollout`): the diffusion methods are traced switches, ``bc`` runs its network in
+the same loop and ``oracle`` the task's scripted expert with the true geometry, each episode
+keeping its own source's actions; a sweep compiles once. Episode
 e of every cell uses the same key (``episode_keys(seed, e)``): the same initial state and
 noise for every method and gripper (common random numbers), and a cell's result does not
 depend on which other cells share its batch. Batches have a fixed size per program, so a
@@ -100,7 +99,6 @@ class Spec:
     bc_checkpoint: Path | None
     out: Path
     devices: int = 1
-    compile_jobs: int = 1  # programs compiled side by side before the first batch
 
     def options(self) -> dict:
         """Task config overrides."""
@@ -169,13 +167,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--coordinator", help="multi-host: jax.distributed coordinator host:port")
     p.add_argument("--num-processes", type=int, help="multi-host: number of processes")
     p.add_argument("--process-id", type=int, help="multi-host: this process's id")
-    p.add_argument(
-        "--compile-jobs",
-        type=int,
-        default=1,
-        help="programs (diffusion, bc, oracle) compiled side by side in threads before the "
-        "first batch (default 1: each compiles at its first batch)",
-    )
     p.add_argument("--out", default=str(DEFAULT_OUT), help="CSV path (.md and .png beside it)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
@@ -322,8 +313,6 @@ def build_spec(args: argparse.Namespace) -> Spec:
         value = v[name]
         if value is not None and not low <= value <= high:
             raise ValueError(f"--{name}={value} is out of range: allowed [{low}, {high}]")
-    if not 1 <= args.compile_jobs <= 3:
-        raise ValueError(f"--compile-jobs={args.compile_jobs} is out of range: allowed [1, 3]")
     if not 0 <= v["seed"] < 2**31:
         raise ValueError(f"--seed={v['seed']} is out of range: allowed [0, 2**31 - 1]")
     if v["max_steps"] is not None and not 1 <= v["max_steps"] <= 10_000:
@@ -371,7 +360,6 @@ def build_spec(args: argparse.Namespace) -> Spec:
         bc_checkpoint=bc_ckpt,
         out=out,
         devices=devices,
-        compile_jobs=args.compile_jobs,
     )
     _check_existing(spec)
     return spec
@@ -475,7 +463,13 @@ def _device_name() -> str:
 
 
 class _Runner:
-    """The compiled programs of one sweep and how to run a batch of (cell, episode) pairs."""
+    """The compiled programs of one sweep and how to run a batch of (cell, episode) pairs.
+
+    The diffusion policy (all its methods), the BC policy and the oracle share one program
+    (`dpadapt_jax.rollout.make_mixed_rollout`): a sweep compiles once. Only policies that
+    disagree on `rollout.MATCHED_FIELDS` (chunk shapes, DDIM steps) get a program each, the
+    oracle joining the first; a sweep of the oracle alone runs the scripted rollout.
+    """
 
     def __init__(self, spec: Spec):
         import envs
@@ -487,27 +481,49 @@ class _Runner:
         self.mesh = sharding.batch_mesh(spec.devices) if spec.devices > 1 else None
         self.env = envs.load(spec.task, spec.robot, list(spec.grippers), **spec.options())
         self.layout = me.obs_layout(self.env.has_cup)
-        self.policies = {}
+        loaded = {}  # kind -> (config, params, normalizer)
         for kind, path in (("diffusion", spec.checkpoint), ("bc", spec.bc_checkpoint)):
             if path is not None:
                 config, params, normalizer = checkpoint.load_policy(path)
-                n_chunks = math.ceil(self.env.max_steps / config.n_action_steps)
-                run = ro.make_policy_rollout(
-                    self.env,
-                    config,
-                    normalizer,
-                    n_chunks=n_chunks,
-                    layout=self.layout,
-                    record_z=False,
-                )
-                self.policies[kind] = (config, sharding.replicate(params, self.mesh), run)
+                loaded[kind] = (config, sharding.replicate(params, self.mesh), normalizer)
+        with_oracle = "oracle" in {self.kind(m) for m in spec.methods}
+        configs = [config for config, _, _ in loaded.values()]
+        matched = all(
+            getattr(c, f) == getattr(configs[0], f) for c in configs for f in ro.MATCHED_FIELDS
+        )
+        members = [list(loaded)] if matched else [[kind] for kind in loaded]
+        self.groups = {}  # group name -> (program, its policies' kinds in params order)
+        self.group_of = {}  # kind -> group name
+        for i, kinds in enumerate(members):
+            oracle = with_oracle and i == 0
+            name = "+".join(kinds + ["oracle"] * oracle)
+            first = loaded[kinds[0]][0]
+            program = ro.make_mixed_rollout(
+                self.env,
+                [(loaded[k][0], loaded[k][2]) for k in kinds],
+                oracle=oracle,
+                n_chunks=math.ceil(self.env.max_steps / first.n_action_steps),
+                layout=self.layout,
+                record_z=False,
+            )
+            self.groups[name] = (program, kinds, tuple(loaded[k][1] for k in kinds))
+            for kind in kinds + ["oracle"] * oracle:
+                self.group_of[kind] = name
+        if with_oracle and not loaded:
+            self.groups["oracle"] = (None, [], ())
+            self.group_of["oracle"] = "oracle"
+        self.num_inference_steps = configs[0].num_inference_steps if configs else None
 
     def kind(self, method: str) -> str:
         from dpadapt_jax import methods as me
 
         return me.get_method(method).kind
 
-    def _inputs(self, kind: str, cells: list[Cell], episodes: list[int], batch: int):
+    def group(self, method: str) -> str:
+        """The program (group name) that runs ``method``'s episodes."""
+        return self.group_of[self.kind(method)]
+
+    def _inputs(self, group: str, cells: list[Cell], episodes: list[int], batch: int):
         """(program, its arguments) for a batch of (cell, episode) pairs padded to ``batch``."""
         import jax
         import numpy as np
@@ -523,68 +539,36 @@ class _Runner:
         keys = np.asarray(episode_keys(self.spec.seed, 0, max(episodes) + 1))[episodes]
         configs = np.asarray([c.gripper for c in cells], np.int32)
         keys, configs = sharding.shard_batch((np.asarray(keys), configs), self.mesh)
-        if kind == "oracle":
+        program, kinds, params = self.groups[group]
+        if program is None:  # the oracle alone
             steps = self.env.max_steps
             reset_keys = jax.vmap(lambda k: ro.episode_keys_split(k)[0])(keys)  # as the policies'
             replay = np.zeros((batch, steps, ACTION_SIZE), np.float32)
             replay, use = sharding.shard_batch((replay, np.zeros((batch,), bool)), self.mesh)
             return make_scripted_rollout(self.env), (reset_keys, configs, replay, use)  # cached
-        config, params, run = self.policies[kind]
-        names = [c.method if kind == "diffusion" else "bc" for c in cells]
-        switches = sharding.shard_batch(
-            ro.mixed_batch(names, config.num_inference_steps), self.mesh
-        )
-        return run, (params, keys, configs, switches)
+        cell_kinds = [self.kind(c.method) for c in cells]
+        # bc and the oracle get "no adaptation, no steps" (the oracle's chunks go unused)
+        names = [
+            c.method if k == "diffusion" else "bc" for c, k in zip(cells, cell_kinds, strict=True)
+        ]
+        switches = sharding.shard_batch(ro.mixed_batch(names, self.num_inference_steps), self.mesh)
+        sources = None
+        if program.oracle_source is not None or len(kinds) > 1:
+            index = {k: i for i, k in enumerate(kinds)} | {"oracle": program.oracle_source}
+            sources = np.asarray([index[k] for k in cell_kinds], np.int32)
+            sources = sharding.shard_batch(sources, self.mesh)
+        return program, (params, keys, configs, switches, sources)
 
-    def compile(self, batches: dict[str, tuple[Cell, int]], jobs: int) -> dict[str, float]:
-        """Compile the program of each kind ({kind: (a cell of it, batch)}) ahead of `run`,
-        ``jobs`` at a time; {kind: seconds}. XLA compiles without holding the GIL, so the
-        sweep's programs (diffusion, bc, oracle) compile side by side; `run` then finds them
-        in JAX's cache. Threads are daemons: an interrupt does not wait for a compile."""
-        import queue
-        import threading
-
-        todo: queue.Queue = queue.Queue()
-        for item in batches.items():
-            todo.put(item)
-        seconds: dict[str, float] = {}
-        errors: list[BaseException] = []
-
-        def work():
-            while True:
-                try:
-                    kind, (cell, batch) = todo.get_nowait()
-                except queue.Empty:
-                    return
-                t0 = time.perf_counter()
-                try:
-                    program, args = self._inputs(kind, [cell], [0], batch)
-                    program.lower(*args).compile()
-                except BaseException as err:  # re-raised in the caller's thread
-                    errors.append(err)
-                    return
-                seconds[kind] = time.perf_counter() - t0
-
-        threads = [threading.Thread(target=work, daemon=True) for _ in range(jobs)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            while t.is_alive():  # join in slices: Ctrl-C stays responsive
-                t.join(0.5)
-        if errors:
-            raise errors[0]
-        return seconds
-
-    def run(self, kind: str, cells: list[Cell], episodes: list[int], batch: int):
+    def run(self, group: str, cells: list[Cell], episodes: list[int], batch: int):
         """Outcomes [n] and QP violations [n] (nan: no QP) of the (cell, episode) pairs."""
         import numpy as np
 
         from dpadapt_jax import sharding
 
         n = len(cells)
-        program, args = self._inputs(kind, cells, episodes, batch)
+        program, args = self._inputs(group, cells, episodes, batch)
         out = program(*args)
-        if kind == "oracle":
+        if self.groups[group][0] is None:  # the scripted rollout
             return sharding.gather(out.outcome)[:n], np.full(n, np.nan)
         outcome, projections, violation = sharding.gather(
             (out.outcome, out.stats.num_projections, out.stats.qp_max_violation)
@@ -692,34 +676,22 @@ def run_sweep(spec: Spec, log=print) -> list[dict]:
         f"{len(todo)} of {len(all_cells)} cells to run, {spec.episodes} episodes each, on "
         f"{meta['device']} ({time.perf_counter() - t_build:.1f} s to build the scene)"
     )
-    plan = {}  # kind -> (batch, its pairs left to run)
-    for kind in ("diffusion", "bc", "oracle"):
-        kind_cells = [c for c in all_cells if runner.kind(c.method) == kind]
+    for group in runner.groups:
+        group_cells = [c for c in all_cells if runner.group(c.method) == group]
         pairs = [
-            (c, e) for c in todo if runner.kind(c.method) == kind for e in range(spec.episodes)
+            (c, e) for c in todo if runner.group(c.method) == group for e in range(spec.episodes)
         ]
-        if pairs:
-            batch = batch_size(len(kind_cells) * spec.episodes, spec.batch, spec.devices)
-            plan[kind] = (batch, pairs)
-    compile_s: dict[str, float] = {}  # added to the first batch's wall (as if compiled there)
-    if spec.compile_jobs > 1 and len(plan) > 1:
-        t0 = time.perf_counter()
-        jobs = min(spec.compile_jobs, len(plan))
-        compile_s = runner.compile({k: (p[0][0], b) for k, (b, p) in plan.items()}, jobs)
-        each = ", ".join(f"{k} {t:.1f} s" for k, t in compile_s.items())
-        log(
-            f"compiled {len(plan)} programs, {jobs} at a time, in "
-            f"{time.perf_counter() - t0:.1f} s ({each})"
-        )
-    for kind, (batch, pairs) in plan.items():
+        if not pairs:
+            continue
+        batch = batch_size(len(group_cells) * spec.episodes, spec.batch, spec.devices)
         outcomes: dict[Cell, list] = {}
         violations: dict[Cell, list] = {}
         walls: dict[Cell, float] = {}
         for start in range(0, len(pairs), batch):
             chunk = pairs[start : start + batch]
             t0 = time.perf_counter()
-            out, viol = runner.run(kind, [c for c, _ in chunk], [e for _, e in chunk], batch)
-            wall = time.perf_counter() - t0 + compile_s.pop(kind, 0.0)
+            out, viol = runner.run(group, [c for c, _ in chunk], [e for _, e in chunk], batch)
+            wall = time.perf_counter() - t0
             for i, (c, _) in enumerate(chunk):
                 outcomes.setdefault(c, []).append(out[i])
                 violations.setdefault(c, []).append(viol[i])
@@ -734,13 +706,13 @@ def run_sweep(spec: Spec, log=print) -> list[dict]:
                         np.array(violations.pop(c)),
                         walls.pop(c),
                         meta,
-                        labels[kind],
+                        labels[runner.kind(c.method)],
                     )
                 )
             if finished:
                 report.write_all(spec.out, ordered(rows))
             log(
-                f"{kind}: episodes {start + len(chunk)}/{len(pairs)} in {wall:.1f} s "
+                f"{group}: episodes {start + len(chunk)}/{len(pairs)} in {wall:.1f} s "
                 f"(batch {batch}); {len(rows)} cells written to {spec.out}"
             )
     return ordered(rows)

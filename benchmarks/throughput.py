@@ -63,8 +63,7 @@ Parts:
 6. ``sweep``: wall time of `benchmarks.sweep.main` for Table I case 1 (pick_place, Franka,
    block, platform 0.09 m, G0..G5, all methods, 100 episodes) and the number of episodes
    its CSV reports (``case1_sweep_wall_s``, ``case1_sweep_episodes``; null, with
-   ``case1_sweep_error``, if it is not available or fails), with the sweep's
-   ``--compile-jobs`` of ``--sweep-compile-jobs`` (``case1_sweep_compile_jobs``).
+   ``case1_sweep_error``, if it is not available or fails).
 
 ``--pad-contact edge`` builds every scene of every part (MJX and C MuJoCo alike, and the
 case-1 sweep) with the edge-capsule pad contacts of `envs.scene.SceneOptions`; the record
@@ -182,12 +181,6 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="the replay part also runs with this many line-search iterations (shipped: 8)",
     )
-    p.add_argument(
-        "--sweep-compile-jobs",
-        type=int,
-        default=1,
-        help="the sweep part's --compile-jobs (1-3: its programs compiled side by side)",
-    )
     p.add_argument("--out", default=None, help="JSON to write (default results/perf/<device>)")
     p.add_argument("--merge", action="store_true", help="update an existing --out file")
     # Test options: a shorter policy horizon, and the untrained fallback's preset.
@@ -237,7 +230,6 @@ class Plan:
     exhaustive_solver: bool
     replay_iterations: int | None
     replay_ls_iterations: int | None
-    sweep_compile_jobs: int
     loop_chunks: int | None
     fallback_preset: str
     out: Path | None
@@ -271,7 +263,6 @@ def validate(args: argparse.Namespace) -> Plan:
     _check("loop-chunks", args.loop_chunks, 1, 10_000)
     _check("replay-iterations", args.replay_iterations, 1, 100)
     _check("replay-ls-iterations", args.replay_ls_iterations, 1, 100)
-    _check("sweep-compile-jobs", args.sweep_compile_jobs, 1, 3)
     if args.fallback_preset not in cfg.PRESET_NAMES:
         raise ValueError(f"unknown --fallback-preset {args.fallback_preset!r}")
     policy_dir = dataset_dir = None
@@ -302,7 +293,6 @@ def validate(args: argparse.Namespace) -> Plan:
         exhaustive_solver=args.exhaustive_solver,
         replay_iterations=args.replay_iterations,
         replay_ls_iterations=args.replay_ls_iterations,
-        sweep_compile_jobs=args.sweep_compile_jobs,
         loop_chunks=args.loop_chunks,
         fallback_preset=args.fallback_preset,
         out=out,
@@ -1054,8 +1044,6 @@ def part_sweep(bench: Bench, record: dict) -> None:
     import importlib
 
     args = case1_args(bench.plan.pad_contact)
-    if bench.plan.sweep_compile_jobs != 1:
-        args += ["--compile-jobs", str(bench.plan.sweep_compile_jobs)]
     wall = episodes = error = None
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "case1.csv")
@@ -1080,7 +1068,6 @@ def part_sweep(bench: Bench, record: dict) -> None:
     record["case1_sweep_wall_s"] = wall
     record["case1_sweep_episodes"] = episodes if error is None else None
     record["case1_sweep_error"] = error
-    record["case1_sweep_compile_jobs"] = bench.plan.sweep_compile_jobs
     record["case1_sweep_command"] = "python -m benchmarks.sweep " + shlex.join(args)
     print(
         f"case 1 sweep: {wall:.1f} s, {episodes} episodes"

@@ -13,8 +13,11 @@ their later chunks add nothing to the statistics.
 Method switches and contexts are traced data: one compiled program serves every diffusion
 method, gripper and calibration of one (env signature, policy config, n_chunks, layout,
 settings, record_z). A BC policy (``policy_config.kind == "bc"``) runs in the same loop with
-``method_switch("bc")``. Programs are cached like `envs.tasks.rollout`'s; the normalizer and
-the per-gripper context table are arguments of the program, not constants baked into it.
+``method_switch("bc")``. `make_mixed_rollout` puts several policies (a diffusion policy and a
+BC policy) and the task's scripted expert in one program, each episode acting with its own
+source (``sources``): a sweep's every method compiles once. Programs are cached like
+`envs.tasks.rollout`'s; the normalizers and the per-gripper context table are arguments of
+the program, not constants baked into it.
 
 Contexts: without ``contexts`` each episode's is gathered by ``configs`` from a table [G]
 precomputed in Python (`gripper_contexts`): `adaptation.adaptation_params(base, env.grippers[g])`
@@ -219,13 +222,79 @@ def make_policy_rollout(
     them does not retrace. ``run.lower(...)`` (same arguments) is the program's
     ``jax.jit(...).lower``: compiling it ahead fills the cache that ``run`` then calls.
     """
+    mixed = make_mixed_rollout(
+        env,
+        [(policy_config, normalizer)],
+        n_chunks=n_chunks,
+        layout=layout,
+        settings=settings,
+        table=table,
+        grasp_width=grasp_width,
+        record_z=record_z,
+        record_full=record_full,
+    )
+
+    def run(params, rngs, configs, switches, contexts=None) -> PolicyRollout:
+        return mixed((params,), rngs, configs, switches, contexts=contexts)
+
+    def lower(params, rngs, configs, switches, contexts=None):
+        return mixed.lower((params,), rngs, configs, switches, contexts=contexts)
+
+    run.traces = mixed.traces
+    run.lower = lower
+    run.n_steps = mixed.n_steps
+    return run
+
+
+MATCHED_FIELDS = ("n_obs_steps", "n_action_steps", "horizon", "num_inference_steps", "obs_dim")
+
+
+def make_mixed_rollout(
+    env: Task,
+    policies: Sequence[tuple[PolicyConfig, nz.PolicyNormalizer]],
+    *,
+    oracle: bool = False,
+    n_chunks: int,
+    layout: me.ObsLayout,
+    settings: proj.ProjectionSettings | None = None,
+    table: me.InferenceContext | None = None,
+    grasp_width: float | None = None,
+    record_z: bool = True,
+    record_full: bool = False,
+) -> Callable[..., PolicyRollout]:
+    """`make_policy_rollout` for several policies, and the scripted expert, in one program.
+
+    A jitted ``run(params, rngs, configs, switches, sources=None, contexts=None)``: ``params``
+    is a tuple of the ``policies``' parameters, in order; episode b acts with policy
+    ``sources[b]`` ([B] int32), or, with ``oracle``, where ``sources[b] == len(policies)``,
+    with the task's scripted expert (``env.expert`` at every step, from the same reset as the
+    policies', as `envs.tasks.rollout.make_scripted_rollout` runs it; its episodes report zero
+    inference stats). Every episode evaluates every policy and the expert and keeps its own
+    (under ``vmap`` a per-episode choice is a select), so one compiled program serves a whole
+    sweep: a diffusion policy's methods (``switches``), a BC policy (``method_switch("bc")``)
+    and the oracle. The policies must agree on `MATCHED_FIELDS`. With one policy and no
+    oracle, ``sources`` is None and the program is `make_policy_rollout`'s.
+    """
     if not (isinstance(n_chunks, int) and n_chunks >= 1):
         raise ValueError(f"n_chunks={n_chunks!r}: allowed integers >= 1")
-    if layout.obs_dim != env.observation_size or policy_config.obs_dim != env.observation_size:
-        raise ValueError(
-            f"obs dims disagree: env {env.observation_size}, layout {layout.obs_dim}, "
-            f"policy {policy_config.obs_dim}"
-        )
+    policies = tuple(policies)
+    if not policies:
+        raise ValueError("policies is empty: a rollout needs at least one policy")
+    first = policies[0][0]
+    for config, _ in policies:
+        if layout.obs_dim != env.observation_size or config.obs_dim != env.observation_size:
+            raise ValueError(
+                f"obs dims disagree: env {env.observation_size}, layout {layout.obs_dim}, "
+                f"policy {config.obs_dim}"
+            )
+        for name in MATCHED_FIELDS:
+            if getattr(config, name) != getattr(first, name):
+                raise ValueError(
+                    f"policies disagree on {name}: {getattr(first, name)} and "
+                    f"{getattr(config, name)}; one program runs policies with equal {name}"
+                )
+    oracle = bool(oracle)
+    selecting = oracle or len(policies) > 1
     settings = proj.ProjectionSettings() if settings is None else settings
     width = object_width(env) if grasp_width is None else float(grasp_width)
     if table is None:
@@ -233,9 +302,13 @@ def make_policy_rollout(
     n_grippers = len(env.grippers)
     if jax.tree_util.tree_leaves(table)[0].shape[:1] != (n_grippers,):
         raise ValueError(f"table must have a leading axis of G = {n_grippers} grippers")
-    core = _program(env, policy_config, n_chunks, layout, settings, record_z, record_full)
+    configs_t = tuple(config for config, _ in policies)
+    normalizers = tuple(normalizer for _, normalizer in policies)
+    core = _program(env, configs_t, oracle, n_chunks, layout, settings, record_z, record_full)
 
-    def inputs(params, rngs, configs, switches, contexts):
+    def inputs(params, rngs, configs, switches, sources, contexts):
+        if not (isinstance(params, tuple) and len(params) == len(policies)):
+            raise ValueError(f"params must be a tuple of {len(policies)} policies' parameters")
         configs = jnp.asarray(configs, jnp.int32)
         batch = configs.shape[0]
         if rngs.shape[0] != batch or switches.adapt.shape != (batch,):
@@ -243,32 +316,52 @@ def make_policy_rollout(
                 f"rngs {rngs.shape}, configs {configs.shape} and switches.adapt "
                 f"{switches.adapt.shape} must share the batch size"
             )
-        return params, normalizer, table, jnp.float32(width), rngs, configs, switches, contexts
+        if selecting:
+            if sources is None or jnp.shape(sources) != (batch,):
+                raise ValueError(f"sources must have shape ({batch},): one per episode")
+            sources = jnp.asarray(sources, jnp.int32)
+        elif sources is not None:
+            raise ValueError("sources: one policy without the oracle takes none")
+        return (
+            params,
+            normalizers,
+            table,
+            jnp.float32(width),
+            rngs,
+            configs,
+            switches,
+            contexts,
+            sources,
+        )
 
-    def run(params, rngs, configs, switches, contexts=None) -> PolicyRollout:
-        return core(*inputs(params, rngs, configs, switches, contexts))
+    def run(params, rngs, configs, switches, sources=None, contexts=None) -> PolicyRollout:
+        return core(*inputs(params, rngs, configs, switches, sources, contexts))
 
-    def lower(params, rngs, configs, switches, contexts=None):
-        return core.lower(*inputs(params, rngs, configs, switches, contexts))
+    def lower(params, rngs, configs, switches, sources=None, contexts=None):
+        return core.lower(*inputs(params, rngs, configs, switches, sources, contexts))
 
     run.traces = core.traces
     run.lower = lower
-    run.n_steps = n_chunks * policy_config.n_action_steps
+    run.n_steps = n_chunks * first.n_action_steps
+    run.oracle_source = len(policies) if oracle else None
     return run
 
 
-def _program(env, config, n_chunks, layout, settings, record_z, record_full):
-    key = (env.signature, config, n_chunks, layout, settings, record_z, record_full)
+def _program(env, configs, oracle, n_chunks, layout, settings, record_z, record_full):
+    key = (env.signature, configs, oracle, n_chunks, layout, settings, record_z, record_full)
     if key in _PROGRAMS:
         return _PROGRAMS[key]
-    to, ta = config.n_obs_steps, config.n_action_steps
+    to, ta = configs[0].n_obs_steps, configs[0].n_action_steps
     n_steps = n_chunks * ta
+    n_policies = len(configs)
+    selecting = oracle or n_policies > 1
     count = [0]
 
-    def episode(params, normalizer, width, rng, config_index, switch, context):
+    def episode(params, normalizers, width, rng, config_index, switch, context, source):
         k_reset, k_policy = episode_keys_split(rng)
         state = env.reset(k_reset, config_index)
         history = jnp.repeat(state.obs[None], to, axis=0)
+        scripted = (source == n_policies) if oracle else None
 
         def chunk_body(carry, i):
             state, history, total, n_run = carry
@@ -278,22 +371,29 @@ def _program(env, config, n_chunks, layout, settings, record_z, record_full):
             ctx = context.replace(
                 grasped=grasped, command_dz=state.ctrl.pos[2] - state.obs[OBS_FLANGE_Z]
             )
-            chunk, stats = me.constrained_predict(
-                config,
-                params,
-                normalizer,
-                history,
-                jax.random.fold_in(k_policy, i),
-                switch,
-                ctx,
-                layout=layout,
-                settings=settings,
-            )
+            key = jax.random.fold_in(k_policy, i)
+            predictions = [
+                me.constrained_predict(
+                    config, p, nrm, history, key, switch, ctx, layout=layout, settings=settings
+                )
+                for config, p, nrm in zip(configs, params, normalizers, strict=True)
+            ]
+            if selecting:  # each episode keeps its own policy's chunk and stats
+                pick = jnp.minimum(source, n_policies - 1)
+                chunk, stats = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs)[pick], *predictions)
+                if oracle:
+                    stats = jax.tree_util.tree_map(
+                        lambda x, zero: jnp.where(scripted, zero, x), stats, _zero_stats()
+                    )
+            else:
+                (chunk, stats) = predictions[0]
             live = ~state.done
             total = accumulate_stats(total, stats, live)
             actions = chunk[to - 1 : to - 1 + ta]
 
             def step_body(s, a):
+                if oracle:
+                    a = jnp.where(scripted, env.expert(s), a)
                 s = env.step(s, a)
                 full = (s.data.qpos, a, s.ctrl.pos) if record_full else None
                 return s, (s.obs, s.obs[OBS_FLANGE_Z], full)
@@ -326,12 +426,15 @@ def _program(env, config, n_chunks, layout, settings, record_z, record_full):
             target=steps(target),
         )
 
-    def policy_rollout(params, normalizer, table, width, rngs, configs, switches, contexts):
+    def policy_rollout(
+        params, normalizers, table, width, rngs, configs, switches, contexts, sources
+    ):
         count[0] += 1
         if contexts is None:
             contexts = jax.tree_util.tree_map(lambda x: x[configs], table)
-        return batched(episode, in_axes=(None, None, None, 0, 0, 0, 0))(
-            params, normalizer, width, rngs, configs, switches, contexts
+        source_axis = 0 if selecting else None
+        return batched(episode, in_axes=(None, None, None, 0, 0, 0, 0, source_axis))(
+            params, normalizers, width, rngs, configs, switches, contexts, sources
         )
 
     jitted = jax.jit(policy_rollout)  # the name XLA's compile logs and events carry

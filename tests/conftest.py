@@ -87,9 +87,7 @@ SMOKE_LOG: list[str] = []  # the smoke sweep's progress lines, and "compile NAME
 
 @pytest.fixture(scope="session")
 def smoke(tmp_path_factory):
-    """The CSV of one uninterrupted ``--config smoke`` sweep on the shipped policies, its
-    three programs compiled side by side (``--compile-jobs 3``; the other runs of test_sweep
-    compile each at its first batch and must give the same CSV).
+    """The CSV of one uninterrupted ``--config smoke`` sweep on the shipped policies.
 
     Its progress lines and, in order among them, one ``compile NAME`` line for each
     program XLA compiled (or read from the cache) go to `SMOKE_LOG`."""
@@ -109,7 +107,7 @@ def smoke(tmp_path_factory):
     jax.monitoring.register_event_duration_secs_listener(on_compile)
     try:
         with contextlib.redirect_stderr(stream):
-            assert run_main(["--config", "smoke", "--compile-jobs", 3, "--out", out]) == 0
+            assert run_main(["--config", "smoke", "--out", out]) == 0
     finally:
         jax.monitoring.unregister_event_duration_listener(on_compile)
         SMOKE_LOG[:] = stream.getvalue().splitlines()

@@ -2,7 +2,9 @@
 
 Untrained tiny network (fresh `init_params`) with a normalizer fitted on the committed
 pick_place dataset: the outcomes mean nothing, the test checks the plumbing (one trace for
-several methods and grippers, valid codes, finite stats, determinism).
+several methods and grippers, valid codes, finite stats, determinism), and that a mixed
+program (two policies and the scripted expert) gives each episode what its own source's
+program gives it.
 """
 
 import time
@@ -52,7 +54,18 @@ def setup():
         f"\npolicy rollout B=4, {run.n_steps} steps: first call {compile_s:.1f} s, "
         f"then {run_s:.2f} s"
     )
-    return dict(run=run, first=first, second=second, again=again, config=config)
+    return dict(
+        run=run,
+        first=first,
+        second=second,
+        again=again,
+        config=config,
+        env=env,
+        params=params,
+        normalizer=normalizer,
+        rngs=rngs,
+        switches=switches,
+    )
 
 
 def test_one_trace_for_mixed_methods_and_grippers(setup):
@@ -86,3 +99,65 @@ def test_deterministic(setup):
     np.testing.assert_array_equal(first.outcome, again.outcome)
     np.testing.assert_array_equal(first.length, again.length)
     np.testing.assert_array_equal(first.flange_z, again.flange_z)
+
+
+def test_mixed_program_gives_each_episode_its_own_sources_result(setup):
+    from envs.tasks.base import ACTION_SIZE, OBS_FLANGE_Z
+    from envs.tasks.rollout import make_scripted_rollout
+
+    env, config, normalizer = setup["env"], setup["config"], setup["normalizer"]
+    rngs, switches, configs = setup["rngs"], setup["switches"], jnp.asarray(CONFIGS)
+    other = init_params(config, jax.random.PRNGKey(7))  # a second policy of the same shape
+    mixed = ro.make_mixed_rollout(
+        env,
+        [(config, normalizer), (config, normalizer)],
+        oracle=True,
+        n_chunks=N_CHUNKS,
+        layout=me.obs_layout(env.has_cup),
+    )
+    assert mixed.oracle_source == 2
+    sources = jnp.array([0, 1, 2, 0], jnp.int32)  # policy 0, policy 1, the expert, policy 0
+    out = jax.device_get(mixed((setup["params"], other), rngs, configs, switches, sources))
+
+    # the references: each source's own program (the policy one, the scripted rollout)
+    ref0 = jax.device_get(setup["first"])
+    ref1 = jax.device_get(setup["run"](other, rngs, configs, switches))
+    t = mixed.n_steps
+    scripted = make_scripted_rollout(env, n_steps=t)
+    reset_keys = jax.vmap(lambda k: ro.episode_keys_split(k)[0])(rngs)
+    replay = jnp.zeros((len(CONFIGS), t, ACTION_SIZE))
+    ref2 = jax.device_get(scripted(reset_keys, configs, replay, jnp.zeros(len(CONFIGS), bool)))
+    ref2_z = np.concatenate(
+        [ref2.obs[:, 1:, OBS_FLANGE_Z], ref2.final.obs[:, None, OBS_FLANGE_Z]], 1
+    )
+
+    for b, (ref, z) in enumerate(
+        [(ref0, ref0.flange_z), (ref1, ref1.flange_z), (ref2, ref2_z), (ref0, ref0.flange_z)]
+    ):
+        assert out.outcome[b] == ref.outcome[b] and out.length[b] == ref.length[b], b
+        np.testing.assert_allclose(out.flange_z[b], z[b], atol=1e-5, err_msg=str(b))
+    assert not np.allclose(ref0.flange_z[1], ref1.flange_z[1])  # the two policies differ
+    for name, value in vars(out.stats).items():  # policies' stats as their own; expert: zero
+        np.testing.assert_array_equal(value[[0, 3]], getattr(ref0.stats, name)[[0, 3]], name)
+        assert value[1] == getattr(ref1.stats, name)[1] and value[2] == 0, name
+    assert out.stats.num_projections[3] == me.DEFAULT_K_PROJ * out.chunks[3]  # dp_ap
+
+
+def test_mixed_program_checks_its_inputs(setup):
+    env, config, normalizer = setup["env"], setup["config"], setup["normalizer"]
+    layout = me.obs_layout(env.has_cup)
+    with pytest.raises(ValueError, match="policies is empty"):
+        ro.make_mixed_rollout(env, [], n_chunks=N_CHUNKS, layout=layout)
+    longer = policy_config("tiny", obs_dim=env.observation_size, action_dim=7, n_action_steps=4)
+    with pytest.raises(ValueError, match="policies disagree on n_action_steps: 8 and 4"):
+        ro.make_mixed_rollout(
+            env, [(config, normalizer), (longer, normalizer)], n_chunks=N_CHUNKS, layout=layout
+        )
+    mixed = ro.make_mixed_rollout(
+        env, [(config, normalizer)], oracle=True, n_chunks=N_CHUNKS, layout=layout
+    )
+    rngs, switches = setup["rngs"], setup["switches"]
+    with pytest.raises(ValueError, match=r"sources must have shape \(4,\)"):
+        mixed((setup["params"],), rngs, jnp.asarray(CONFIGS), switches)
+    with pytest.raises(ValueError, match="params must be a tuple of 1"):
+        mixed(setup["params"], rngs, jnp.asarray(CONFIGS), switches, jnp.zeros(4, jnp.int32))

@@ -2,13 +2,11 @@
 
 The 4-device run is a subprocess with ``--xla_force_host_platform_device_count=4`` (the
 device count is fixed when JAX starts); the 1-device reference is the session's smoke sweep
-(conftest). The subprocess runs one of its four methods, dp_ap (the diffusion program, with
-the denoiser, the projection and the physics): its batch is 2 grippers x 3 episodes = 6,
-which does not divide over 4 devices, so it is padded to 8 and the padding is masked. Its
-cells must equal the same cells of the 1-device sweep, whose diffusion batch also held dp
-(12 episodes). BC and the oracle go through the same `run` (same keys, padding, sharding
-and gather); only the network differs, so a second 4-device program (44 s here) would test
-no sharding code that dp_ap does not.
+(conftest). The subprocess runs three of its four methods, dp_ap, bc and the oracle, in the
+sweep's one program (the denoiser, the projection, the BC network, the scripted expert and
+the physics): its batch is 3 methods x 2 grippers x 3 episodes = 18, which does not divide
+over 4 devices, so it is padded to 20 and the padding is masked. Its cells must equal the
+same cells of the 1-device sweep, whose batch of 24 also held dp.
 """
 
 import csv
@@ -25,7 +23,7 @@ from benchmarks.sweep import main
 from dpadapt_jax import sharding
 
 REPO = Path(__file__).resolve().parents[1]
-FOUR_DEVICE_METHODS = ("dp_ap",)  # the diffusion program with the QP
+FOUR_DEVICE_METHODS = ("dp_ap", "bc", "oracle")  # every source of the program, the QP
 
 
 def cells(path):
@@ -43,9 +41,9 @@ def test_sweep_on_four_devices_matches_one_device(tmp_path, smoke):
     result = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-2000:]
     rows = report.read_rows(four)
-    assert len(rows) == 2 and all(r["episodes"] == "3" for r in rows)
+    assert len(rows) == 6 and all(r["episodes"] == "3" for r in rows)
     same = [r for r in cells(smoke) if r["method"] in FOUR_DEVICE_METHODS]
-    assert len(same) == 2 and cells(four) == same  # every count, interval and QP violation
+    assert len(same) == 6 and cells(four) == same  # every count, interval and QP violation
 
 
 def test_mesh_helpers_pad_and_refuse():

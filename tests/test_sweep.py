@@ -48,16 +48,12 @@ def test_smoke_sweep_writes_a_valid_csv_table_and_plot(smoke):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_the_programs_compile_side_by_side_before_the_first_batch(smoke):
-    # diffusion and bc are two programs of `make_policy_rollout`, oracle one scripted one
-    (i,) = [i for i, line in enumerate(SMOKE_LOG) if line.startswith("compiled 3 programs")]
-    assert "3 at a time" in SMOKE_LOG[i], SMOKE_LOG[i]
-    ahead, after = SMOKE_LOG[:i], SMOKE_LOG[i + 1 :]
-    assert ahead.count("compile jit(policy_rollout)") == 2, ahead
-    assert ahead.count("compile jit(scripted_rollout)") == 1, ahead
-    # the batches found them compiled: no rollout program compiles again
-    assert not [line for line in after if line.endswith("_rollout)")], after
-    assert sum(line.startswith(("diffusion:", "bc:", "oracle:")) for line in after) == 3
+def test_the_sweep_compiles_one_program_for_all_methods(smoke):
+    # dp, dp_ap, bc and the oracle: one policy rollout, no scripted rollout, one batch of 24
+    compiled = [line for line in SMOKE_LOG if line.endswith("_rollout)")]
+    assert compiled == ["compile jit(policy_rollout)"], SMOKE_LOG
+    batches = [line for line in SMOKE_LOG if "episodes 24/24" in line]
+    assert len(batches) == 1 and batches[0].startswith("diffusion+bc+oracle:"), SMOKE_LOG
 
 
 def test_rerun_skips_finished_cells_and_same_seed_is_identical(smoke, tmp_path, capsys):
@@ -72,7 +68,9 @@ def test_rerun_skips_finished_cells_and_same_seed_is_identical(smoke, tmp_path, 
 
 def test_killed_sweep_resumes_to_the_uninterrupted_result(smoke, tmp_path):
     out = tmp_path / "killed.csv"
-    cmd = [sys.executable, "-m", "benchmarks.sweep", "--config", "smoke", "--out", str(out)]
+    # two batches of 12 (the smoke sweep's 24 episodes are one batch): the kill lands between
+    cmd = [sys.executable, "-m", "benchmarks.sweep", "--config", "smoke", "--batch", "12"]
+    cmd += ["--out", str(out)]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 600
@@ -84,8 +82,8 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(smoke, tmp_path):
         proc.wait()
     partial = report.read_rows(out)  # whatever the kill left is a valid CSV
     assert 0 < len(partial) < SMOKE_CELLS
-    assert run_main(["--config", "smoke", "--out", out, "--quiet"]) == 0
-    assert rows_without_wall(out) == rows_without_wall(smoke)
+    assert run_main(["--config", "smoke", "--batch", 12, "--out", out, "--quiet"]) == 0
+    assert rows_without_wall(out) == rows_without_wall(smoke)  # batches of 12 as of 24
 
 
 def test_other_settings_on_an_existing_output_are_refused(smoke, capsys):
@@ -142,7 +140,6 @@ BAD_INPUT = {
     "start pose on push": (["--task", "push", "--start-pose", "tcp"], "push starts with the"),
     "unknown pad contact": (["--pad-contact", "disc"], "--pad-contact 'disc' is unknown; known:"),
     "unknown config": (["--config", "huge"], "unknown --config 'huge'"),
-    "compile jobs": (["--compile-jobs", "4"], "--compile-jobs=4 is out of range: allowed [1, 3]"),
 }
 
 

@@ -142,7 +142,6 @@ def _geom_names(model) -> list[str]:
         ["--pad-contact", "sphere"],
         ["--replay-iterations", "0"],
         ["--replay-ls-iterations", "101"],
-        ["--sweep-compile-jobs", "4"],
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(bad, tmp_path, capsys):

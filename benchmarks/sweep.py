@@ -60,6 +60,7 @@ CONFIGS = {  # --config presets; explicit arguments override them
     "smoke": dict(grippers="G0,G1", methods="dp,dp_ap,bc,oracle", episodes=3, max_steps=16),
 }
 DEFAULT_BATCH = {"cpu": 64, "gpu": 4096}
+PROGRAMS = ("one", "per-kind")
 
 
 OPTION_FIELDS = ("platform_h", "start_pose", "pad_contact", "max_steps")  # None: task default
@@ -99,6 +100,7 @@ class Spec:
     bc_checkpoint: Path | None
     out: Path
     devices: int = 1
+    programs: str = "one"  # one compiled program for every method, or one per kind
 
     def options(self) -> dict:
         """Task config overrides."""
@@ -167,6 +169,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--coordinator", help="multi-host: jax.distributed coordinator host:port")
     p.add_argument("--num-processes", type=int, help="multi-host: number of processes")
     p.add_argument("--process-id", type=int, help="multi-host: this process's id")
+    p.add_argument(
+        "--programs",
+        default="one",
+        help="one (every method in one compiled program: one compile; default) or per-kind "
+        "(diffusion, bc and oracle each their own: three compiles, but on CPU the oracle and "
+        "bc episodes skip the denoiser)",
+    )
     p.add_argument("--out", default=str(DEFAULT_OUT), help="CSV path (.md and .png beside it)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
@@ -313,6 +322,8 @@ def build_spec(args: argparse.Namespace) -> Spec:
         value = v[name]
         if value is not None and not low <= value <= high:
             raise ValueError(f"--{name}={value} is out of range: allowed [{low}, {high}]")
+    if args.programs not in PROGRAMS:
+        raise ValueError(f"--programs {args.programs!r} is unknown; known: {', '.join(PROGRAMS)}")
     if not 0 <= v["seed"] < 2**31:
         raise ValueError(f"--seed={v['seed']} is out of range: allowed [0, 2**31 - 1]")
     if v["max_steps"] is not None and not 1 <= v["max_steps"] <= 10_000:
@@ -360,6 +371,7 @@ def build_spec(args: argparse.Namespace) -> Spec:
         bc_checkpoint=bc_ckpt,
         out=out,
         devices=devices,
+        programs=args.programs,
     )
     _check_existing(spec)
     return spec
@@ -465,10 +477,11 @@ def _device_name() -> str:
 class _Runner:
     """The compiled programs of one sweep and how to run a batch of (cell, episode) pairs.
 
-    The diffusion policy (all its methods), the BC policy and the oracle share one program
-    (`dpadapt_jax.rollout.make_mixed_rollout`): a sweep compiles once. Only policies that
-    disagree on `rollout.MATCHED_FIELDS` (chunk shapes, DDIM steps) get a program each, the
-    oracle joining the first; a sweep of the oracle alone runs the scripted rollout.
+    With ``programs="one"`` the diffusion policy (all its methods), the BC policy and the
+    oracle share one program (`dpadapt_jax.rollout.make_mixed_rollout`): a sweep compiles
+    once. Policies that disagree on `rollout.MATCHED_FIELDS` (chunk shapes, DDIM steps) get
+    a program each, the oracle joining the first. With ``"per-kind"`` each policy has its
+    own program and the oracle runs the scripted rollout, as does a sweep of the oracle alone.
     """
 
     def __init__(self, spec: Spec):
@@ -491,11 +504,12 @@ class _Runner:
         matched = all(
             getattr(c, f) == getattr(configs[0], f) for c in configs for f in ro.MATCHED_FIELDS
         )
-        members = [list(loaded)] if matched else [[kind] for kind in loaded]
-        self.groups = {}  # group name -> (program, its policies' kinds in params order)
+        one = spec.programs == "one" and matched
+        members = [list(loaded)] if one else [[kind] for kind in loaded]
+        self.groups = {}  # name -> (program, its policies' kinds, their params, DDIM steps)
         self.group_of = {}  # kind -> group name
         for i, kinds in enumerate(members):
-            oracle = with_oracle and i == 0
+            oracle = with_oracle and i == 0 and spec.programs == "one"
             name = "+".join(kinds + ["oracle"] * oracle)
             first = loaded[kinds[0]][0]
             program = ro.make_mixed_rollout(
@@ -506,13 +520,13 @@ class _Runner:
                 layout=self.layout,
                 record_z=False,
             )
-            self.groups[name] = (program, kinds, tuple(loaded[k][1] for k in kinds))
+            params = tuple(loaded[k][1] for k in kinds)
+            self.groups[name] = (program, kinds, params, first.num_inference_steps)
             for kind in kinds + ["oracle"] * oracle:
                 self.group_of[kind] = name
-        if with_oracle and not loaded:
-            self.groups["oracle"] = (None, [], ())
+        if with_oracle and "oracle" not in self.group_of:  # the scripted rollout
+            self.groups["oracle"] = (None, [], (), None)
             self.group_of["oracle"] = "oracle"
-        self.num_inference_steps = configs[0].num_inference_steps if configs else None
 
     def kind(self, method: str) -> str:
         from dpadapt_jax import methods as me
@@ -539,8 +553,8 @@ class _Runner:
         keys = np.asarray(episode_keys(self.spec.seed, 0, max(episodes) + 1))[episodes]
         configs = np.asarray([c.gripper for c in cells], np.int32)
         keys, configs = sharding.shard_batch((np.asarray(keys), configs), self.mesh)
-        program, kinds, params = self.groups[group]
-        if program is None:  # the oracle alone
+        program, kinds, params, ddim_steps = self.groups[group]
+        if program is None:  # the scripted rollout
             steps = self.env.max_steps
             reset_keys = jax.vmap(lambda k: ro.episode_keys_split(k)[0])(keys)  # as the policies'
             replay = np.zeros((batch, steps, ACTION_SIZE), np.float32)
@@ -551,7 +565,7 @@ class _Runner:
         names = [
             c.method if k == "diffusion" else "bc" for c, k in zip(cells, cell_kinds, strict=True)
         ]
-        switches = sharding.shard_batch(ro.mixed_batch(names, self.num_inference_steps), self.mesh)
+        switches = sharding.shard_batch(ro.mixed_batch(names, ddim_steps), self.mesh)
         sources = None
         if program.oracle_source is not None or len(kinds) > 1:
             index = {k: i for i, k in enumerate(kinds)} | {"oracle": program.oracle_source}

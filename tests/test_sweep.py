@@ -8,6 +8,7 @@ batch and resumed, and the bad-input battery (exit 2, one line, no files).
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -54,6 +55,17 @@ def test_the_sweep_compiles_one_program_for_all_methods(smoke):
     assert compiled == ["compile jit(policy_rollout)"], SMOKE_LOG
     batches = [line for line in SMOKE_LOG if "episodes 24/24" in line]
     assert len(batches) == 1 and batches[0].startswith("diffusion+bc+oracle:"), SMOKE_LOG
+
+
+def test_per_kind_programs_give_the_same_cells(smoke, tmp_path, capsys):
+    # a program of its own for dp and the scripted rollout for the oracle (bc's is dp's kind)
+    out = tmp_path / "per_kind.csv"
+    argv = ["--config", "smoke", "--methods", "dp,oracle", "--programs", "per-kind"]
+    assert run_main([*argv, "--out", out]) == 0
+    batches = re.findall(r"^([\w+]+): episodes 6/6 ", capsys.readouterr().err, re.MULTILINE)
+    assert batches == ["diffusion", "oracle"], batches
+    same = [r for r in rows_without_wall(smoke) if r["method"] in ("dp", "oracle")]
+    assert rows_without_wall(out) == same
 
 
 def test_rerun_skips_finished_cells_and_same_seed_is_identical(smoke, tmp_path, capsys):
@@ -140,6 +152,10 @@ BAD_INPUT = {
     "start pose on push": (["--task", "push", "--start-pose", "tcp"], "push starts with the"),
     "unknown pad contact": (["--pad-contact", "disc"], "--pad-contact 'disc' is unknown; known:"),
     "unknown config": (["--config", "huge"], "unknown --config 'huge'"),
+    "unknown programs": (
+        ["--programs", "two"],
+        "--programs 'two' is unknown; known: one, per-kind",
+    ),
 }
 
 

@@ -504,7 +504,7 @@ class _Runner:
         matched = all(
             getattr(c, f) == getattr(configs[0], f) for c in configs for f in ro.MATCHED_FIELDS
         )
-        one = spec.programs == "one" and matched
+        one = spec.programs == "one" and matched and bool(loaded)  # no policy: no group
         members = [list(loaded)] if one else [[kind] for kind in loaded]
         self.groups = {}  # name -> (program, its policies' kinds, their params, DDIM steps)
         self.group_of = {}  # kind -> group name

@@ -68,6 +68,17 @@ def test_per_kind_programs_give_the_same_cells(smoke, tmp_path, capsys):
     assert rows_without_wall(out) == same
 
 
+def test_an_oracle_only_sweep_runs_the_scripted_rollout(smoke, tmp_path, capsys):
+    # no policy loaded: the oracle's program is the scripted rollout (cached by the test above)
+    out = tmp_path / "oracle.csv"
+    assert run_main(["--config", "smoke", "--methods", "oracle", "--out", out]) == 0
+    batches = re.findall(r"^([\w+]+): episodes 6/6 ", capsys.readouterr().err, re.MULTILINE)
+    assert batches == ["oracle"], batches
+    assert rows_without_wall(out) == [
+        r for r in rows_without_wall(smoke) if r["method"] == "oracle"
+    ]
+
+
 def test_rerun_skips_finished_cells_and_same_seed_is_identical(smoke, tmp_path, capsys):
     before = smoke.read_bytes()
     assert run_main(["--config", "smoke", "--out", smoke]) == 0

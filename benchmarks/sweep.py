@@ -567,7 +567,7 @@ class _Runner:
         ]
         switches = sharding.shard_batch(ro.mixed_batch(names, ddim_steps), self.mesh)
         sources = None
-        if program.oracle_source is not None or len(kinds) > 1:
+        if program.selecting:
             index = {k: i for i, k in enumerate(kinds)} | {"oracle": program.oracle_source}
             sources = np.asarray([index[k] for k in cell_kinds], np.int32)
             sources = sharding.shard_batch(sources, self.mesh)

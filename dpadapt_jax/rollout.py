@@ -219,8 +219,7 @@ def make_policy_rollout(
 
     ``run`` returns a `PolicyRollout`; ``run.traces()`` counts how often the program was
     traced (a retrace means a recompile). Method switches / contexts are data: swapping
-    them does not retrace. ``run.lower(...)`` (same arguments) is the program's
-    ``jax.jit(...).lower``: compiling it ahead fills the cache that ``run`` then calls.
+    them does not retrace.
     """
     mixed = make_mixed_rollout(
         env,
@@ -237,11 +236,7 @@ def make_policy_rollout(
     def run(params, rngs, configs, switches, contexts=None) -> PolicyRollout:
         return mixed((params,), rngs, configs, switches, contexts=contexts)
 
-    def lower(params, rngs, configs, switches, contexts=None):
-        return mixed.lower((params,), rngs, configs, switches, contexts=contexts)
-
     run.traces = mixed.traces
-    run.lower = lower
     run.n_steps = mixed.n_steps
     return run
 
@@ -273,7 +268,8 @@ def make_mixed_rollout(
     (under ``vmap`` a per-episode choice is a select), so one compiled program serves a whole
     sweep: a diffusion policy's methods (``switches``), a BC policy (``method_switch("bc")``)
     and the oracle. The policies must agree on `MATCHED_FIELDS`. With one policy and no
-    oracle, ``sources`` is None and the program is `make_policy_rollout`'s.
+    oracle, ``sources`` is None and the program is `make_policy_rollout`'s;
+    ``run.selecting`` says whether ``run`` takes ``sources``.
     """
     if not (isinstance(n_chunks, int) and n_chunks >= 1):
         raise ValueError(f"n_chunks={n_chunks!r}: allowed integers >= 1")
@@ -337,12 +333,9 @@ def make_mixed_rollout(
     def run(params, rngs, configs, switches, sources=None, contexts=None) -> PolicyRollout:
         return core(*inputs(params, rngs, configs, switches, sources, contexts))
 
-    def lower(params, rngs, configs, switches, sources=None, contexts=None):
-        return core.lower(*inputs(params, rngs, configs, switches, sources, contexts))
-
     run.traces = core.traces
-    run.lower = lower
     run.n_steps = n_chunks * first.n_action_steps
+    run.selecting = selecting  # whether run takes sources
     run.oracle_source = len(policies) if oracle else None
     return run
 
@@ -443,7 +436,6 @@ def _program(env, configs, oracle, n_chunks, layout, settings, record_z, record_
         return jitted(*args)
 
     core.traces = lambda: count[0]
-    core.lower = jitted.lower
     if len(_PROGRAMS) >= _MAX_PROGRAMS:
         _PROGRAMS.pop(next(iter(_PROGRAMS)))
     _PROGRAMS[key] = core

@@ -57,12 +57,17 @@ def test_the_sweep_compiles_one_program_for_all_methods(smoke):
     assert len(batches) == 1 and batches[0].startswith("diffusion+bc+oracle:"), SMOKE_LOG
 
 
+def batch_groups(err: str, done: str) -> list[str]:
+    """The programs (group names) of the progress lines that report ``done`` episodes."""
+    return re.findall(rf"^([\w+]+): episodes {done} ", err, re.MULTILINE)
+
+
 def test_per_kind_programs_give_the_same_cells(smoke, tmp_path, capsys):
     # a program of its own for dp and the scripted rollout for the oracle (bc's is dp's kind)
     out = tmp_path / "per_kind.csv"
     argv = ["--config", "smoke", "--methods", "dp,oracle", "--programs", "per-kind"]
     assert run_main([*argv, "--out", out]) == 0
-    batches = re.findall(r"^([\w+]+): episodes 6/6 ", capsys.readouterr().err, re.MULTILINE)
+    batches = batch_groups(capsys.readouterr().err, "6/6")
     assert batches == ["diffusion", "oracle"], batches
     same = [r for r in rows_without_wall(smoke) if r["method"] in ("dp", "oracle")]
     assert rows_without_wall(out) == same
@@ -72,7 +77,7 @@ def test_an_oracle_only_sweep_runs_the_scripted_rollout(smoke, tmp_path, capsys)
     # no policy loaded: the oracle's program is the scripted rollout (cached by the test above)
     out = tmp_path / "oracle.csv"
     assert run_main(["--config", "smoke", "--methods", "oracle", "--out", out]) == 0
-    batches = re.findall(r"^([\w+]+): episodes 6/6 ", capsys.readouterr().err, re.MULTILINE)
+    batches = batch_groups(capsys.readouterr().err, "6/6")
     assert batches == ["oracle"], batches
     assert rows_without_wall(out) == [
         r for r in rows_without_wall(smoke) if r["method"] == "oracle"

@@ -53,7 +53,7 @@ def make_scripted_rollout(
     (default ``env.max_steps``). With ``run_on`` the physics of a decided episode keeps
     running (`Task.step` with ``freeze=False``; outcomes stay latched). Environments with
     equal `Task.signature` share the compiled program (a bounded cache of the last
-    `_MAX_PROGRAMS`). ``run.lower(...)`` (same arguments) is its ``jax.jit(...).lower``.
+    `_MAX_PROGRAMS`).
     """
     n_steps = env.max_steps if n_steps is None else int(n_steps)
     run_on = bool(run_on)
@@ -78,19 +78,10 @@ def make_scripted_rollout(
 
     run = jax.jit(scripted_rollout)
 
-    def check(replay):
+    def checked(rngs, configs, replay, use_replay):
         if replay.shape[1:] != (n_steps, ACTION_SIZE):
             raise ValueError(f"replay has shape {replay.shape}, expected [B, {n_steps}, 7]")
-
-    def checked(rngs, configs, replay, use_replay):
-        check(replay)
         return run(rngs, configs, replay, use_replay)
-
-    def lower(rngs, configs, replay, use_replay):
-        check(replay)
-        return run.lower(rngs, configs, replay, use_replay)
-
-    checked.lower = lower
 
     if len(_PROGRAMS) >= _MAX_PROGRAMS:
         _PROGRAMS.pop(next(iter(_PROGRAMS)))

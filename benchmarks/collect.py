@@ -8,7 +8,8 @@ Runs N expert episodes as batches of one compiled program, keeps the successful 
 with --keep-failures), each up to its deciding step or, with ``--tail N``, N steps past it
 (the physics runs on and the expert holds its last pose: demonstrations of what follows
 success, such as the retreat after a release; at most ``max_steps``), and writes
-``dataset.npz`` + ``meta.json`` with `dpadapt_jax.data.save_dataset`. ``--option`` overrides
+``dataset.npz`` + ``states.npz`` (the MuJoCo state of every step, from which rendered
+observations are made) + ``meta.json`` with `dpadapt_jax.data.save_dataset`. ``--option`` overrides
 a field of the task's config (e.g. ``--option object=banana``, ``--option
 platform_h=0.22``). Every argument is checked before anything is compiled or written; a
 problem prints one line to stderr and exits with code 2. The last lines printed are
@@ -179,7 +180,15 @@ def main(argv: list[str] | None = None) -> int:
             "device": device,
             "batch_size": batch_size,
         }
-        save_dataset(args.out, result.obs, result.action, result.episode_ends, meta)
+        save_dataset(
+            args.out,
+            result.obs,
+            result.action,
+            result.episode_ends,
+            meta,
+            qpos=result.qpos,
+            qvel=result.qvel,
+        )
         print(f"wrote {kept} episodes ({result.obs.shape[0]} steps) to {args.out}")
     print(f"success_rate={result.success_rate:.4f} episodes={args.episodes}")
     for name in OUTCOMES:

@@ -106,8 +106,8 @@ class Spec:
     seed: int
     max_steps: int | None
     batch: int
-    checkpoint: Path | None  # diffusion policy (None if no diffusion method)
-    bc_checkpoint: Path | None
+    # (policy, checkpoint) of each trained policy the methods run (`methods.POLICIES`)
+    checkpoints: tuple[tuple[str, Path], ...]
     out: Path
     devices: int = 1
     programs: str = "one"  # one compiled program for every method, or one per kind
@@ -173,6 +173,9 @@ def _parser() -> argparse.ArgumentParser:
         "--checkpoint", help="diffusion policy (default results/policies/TASK/diffusion)"
     )
     p.add_argument("--bc-checkpoint", help="BC policy (default results/policies/TASK/bc)")
+    p.add_argument(
+        "--dp3-checkpoint", help="point-cloud diffusion policy (default results/policies/TASK/dp3)"
+    )
     p.add_argument(
         "--devices", type=int, help="devices to shard each batch over (default: all local)"
     )
@@ -249,9 +252,12 @@ def _check_writable(path: Path) -> None:
         check_output_file("--out", p)
 
 
-def _check_policy(path: Path, task: str, kind: str, obs_dim: int, flag: str) -> None:
+def _check_policy(path: Path, task: str, policy: str, obs_dim: int) -> None:
     from dpadapt_jax import checkpoint
+    from dpadapt_jax import methods as me
 
+    source = me.POLICIES[policy]
+    kind, flag = source.kind, source.flag
     if not path.exists():
         raise ValueError(f"{flag} {str(path)!r} does not exist")
     try:
@@ -268,6 +274,11 @@ def _check_policy(path: Path, task: str, kind: str, obs_dim: int, flag: str) -> 
         raise ValueError(
             f"{flag} {str(path)!r} takes observations of {pc['obs_dim']}, {task} has {obs_dim}"
         )
+    sees = pc.get("vision") is not None
+    if sees != source.vision:
+        what = "a point-cloud policy" if sees else "a state policy"
+        rows = ", ".join(me.methods_of(policy))
+        raise ValueError(f"{flag} {str(path)!r} is {what}: the methods {rows} need the other")
 
 
 def build_spec(args: argparse.Namespace) -> Spec:
@@ -354,14 +365,14 @@ def build_spec(args: argparse.Namespace) -> Spec:
     make_config(v["task"], **overrides)  # validates platform_h and the rest
     obs_dim = ObsLayout.for_task(task_class(v["task"]).has_cup).obs_dim
 
-    kinds = {me.get_method(m).kind for m in methods}
-    ckpt = bc_ckpt = None
-    if "diffusion" in kinds:
-        ckpt = Path(args.checkpoint or POLICY_ROOT / v["task"] / "diffusion")
-        _check_policy(ckpt, v["task"], "diffusion", obs_dim, "--checkpoint")
-    if "bc" in kinds:
-        bc_ckpt = Path(args.bc_checkpoint or POLICY_ROOT / v["task"] / "bc")
-        _check_policy(bc_ckpt, v["task"], "bc", obs_dim, "--bc-checkpoint")
+    checkpoints = []
+    for policy in dict.fromkeys(me.get_method(m).policy for m in methods):
+        if policy == "oracle":
+            continue
+        given = getattr(args, me.POLICIES[policy].flag.lstrip("-").replace("-", "_"))
+        path = Path(given or POLICY_ROOT / v["task"] / policy)
+        _check_policy(path, v["task"], policy, obs_dim)
+        checkpoints.append((policy, path))
     out = Path(args.out)
     _check_writable(out)
     import jax
@@ -385,8 +396,7 @@ def build_spec(args: argparse.Namespace) -> Spec:
         seed=v["seed"],
         max_steps=v["max_steps"],
         batch=batch,
-        checkpoint=ckpt,
-        bc_checkpoint=bc_ckpt,
+        checkpoints=tuple(checkpoints),
         out=out,
         devices=devices,
         programs=args.programs,
@@ -405,13 +415,12 @@ def _scene_platform(spec: Spec) -> float | None:
 
 
 def checkpoint_labels(spec: Spec) -> dict[str, str]:
-    """The ``checkpoint`` column per method kind: path@step of each policy, ``expert``."""
+    """The ``checkpoint`` column per trained policy: path@step of each, ``expert``."""
     from dpadapt_jax import checkpoint
 
     labels = {"oracle": "expert"}
-    for kind, path in (("diffusion", spec.checkpoint), ("bc", spec.bc_checkpoint)):
-        if path is not None:
-            labels[kind] = f"{path.as_posix()}@{checkpoint.latest_step(path)}"
+    for policy, path in spec.checkpoints:
+        labels[policy] = f"{path.as_posix()}@{checkpoint.latest_step(path)}"
     return labels
 
 
@@ -464,7 +473,7 @@ def _check_existing(spec: Spec) -> None:
         want = {
             "episodes": str(spec.episodes),
             "seed": str(spec.seed),
-            "checkpoint": labels[me.get_method(cell.method).kind],
+            "checkpoint": labels[me.get_method(cell.method).policy],
         }
         for field, value in want.items():
             if row[field] != value:
@@ -508,11 +517,10 @@ class _Runner:
         self.spec = spec
         self.mesh = sharding.batch_mesh(spec.devices) if spec.devices > 1 else None
         self.env = envs.load(spec.task, spec.robot, list(spec.grippers), **spec.options())
-        loaded = {}  # kind -> (config, params, normalizer)
-        for kind, path in (("diffusion", spec.checkpoint), ("bc", spec.bc_checkpoint)):
-            if path is not None:
-                config, params, normalizer = checkpoint.load_policy(path)
-                loaded[kind] = (config, sharding.replicate(params, self.mesh), normalizer)
+        loaded = {}  # policy -> (config, params, normalizer)
+        for policy, path in spec.checkpoints:
+            config, params, normalizer = checkpoint.load_policy(path)
+            loaded[policy] = (config, sharding.replicate(params, self.mesh), normalizer)
         with_oracle = "oracle" in {self.kind(m) for m in spec.methods}
         configs = [config for config, _, _ in loaded.values()]
         matched = all(
@@ -542,9 +550,10 @@ class _Runner:
             self.group_of["oracle"] = "oracle"
 
     def kind(self, method: str) -> str:
+        """The trained policy that runs ``method`` (`methods.POLICIES`; "oracle")."""
         from dpadapt_jax import methods as me
 
-        return me.get_method(method).kind
+        return me.get_method(method).policy
 
     def group(self, method: str) -> str:
         """The program (group name) that runs ``method``'s episodes."""
@@ -567,9 +576,7 @@ class _Runner:
         program, kinds, params, ddim_steps = self.groups[group]
         cell_kinds = [self.kind(c.method) for c in cells]
         # bc and the oracle get "no adaptation, no steps" (the oracle's chunks go unused)
-        names = [
-            c.method if k == "diffusion" else "bc" for c, k in zip(cells, cell_kinds, strict=True)
-        ]
+        names = [c.method if me.get_method(c.method).kind == "diffusion" else "bc" for c in cells]
         if ddim_steps is None:  # the oracle's own program: no policy reads the switches
             switches = me.mixed_batch(names, 1, k_proj=0)
         else:

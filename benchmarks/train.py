@@ -2,13 +2,21 @@
 
     python -m benchmarks.train --task pick_place --data DATA_DIR --out RUN_DIR \
         [--config tiny|small|default] [--policy diffusion|bc] [--steps N] [--seed S] \
-        [--export POLICY_DIR]
+        [--export POLICY_DIR] [--observation state|pointcloud] [--camera scene|hand] \
+        [--camera-size WxH] [--points N] [--sampler fps|random]
 
 Everything (arguments, dataset, configs, an existing run in --out) is checked before anything
 is compiled or written; a problem prints one line to stderr and exits with code 2.
 ``--steps`` sets the schedule length ``total_steps`` (warm-up capped at steps - 1).
 ``--export`` then writes the EMA weights, normalizer and configs alone (what
 ``python -m benchmarks.sweep --checkpoint`` reads; about a third of a full checkpoint).
+
+``--observation pointcloud`` trains a point-cloud policy (DP3's encoder beside the network,
+`dpadapt_jax.vision`): its clouds are rendered from the dataset's states (``states.npz``)
+with the named camera (`envs.cameras`), at its own resolution unless ``--camera-size`` gives
+one, down-sampled to ``--points`` (default 512) by ``--sampler``. A camera that sees none of
+the workspace in the dataset's first step, or more points than pixels, is refused up front.
+Such a policy is what ``python -m benchmarks.sweep --dp3-checkpoint`` reads.
 """
 
 from __future__ import annotations
@@ -40,12 +48,55 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--checkpoint-every", type=int, help="override the checkpoint interval")
     parser.add_argument("--devices", type=int, default=1, help="split each batch over N devices")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--observation", default="state", help="state or pointcloud")
+    parser.add_argument("--camera", default="scene", help="pointcloud: scene or hand")
+    parser.add_argument("--camera-size", help="pointcloud: WxH pixels (default the camera's)")
+    parser.add_argument("--points", type=int, default=512, help="pointcloud: points per cloud")
+    parser.add_argument("--sampler", default="fps", help="pointcloud: fps or random")
     return parser
 
 
-def _configs(args: argparse.Namespace, obs_dim: int, action_dim: int):
+OBSERVATIONS = ("state", "pointcloud")
+
+
+def _vision(args: argparse.Namespace, dataset):
+    """The `VisionConfig` of ``--observation pointcloud`` (None for state), checked against
+    the dataset: states present, and the camera sees the workspace in its first step."""
+    if args.observation not in OBSERVATIONS:
+        raise ValueError(
+            f"unknown --observation {args.observation!r}; known: {', '.join(OBSERVATIONS)}"
+        )
+    if args.observation == "state":
+        return None
+    from dpadapt_jax import pointcloud as pc
+    from dpadapt_jax import vision as vz
+    from envs import cameras
+
+    known = {c.name: c for c in cameras.DEFAULT_CAMERAS}
+    if args.camera not in known:
+        raise ValueError(f"unknown --camera {args.camera!r}; known: {', '.join(known)}")
+    camera = known[args.camera]
+    if args.camera_size is not None:
+        width, sep, height = args.camera_size.partition("x")
+        if not (sep and width.isdigit() and height.isdigit()):
+            raise ValueError(f"--camera-size {args.camera_size!r} must look like WxH, e.g. 84x84")
+        camera = camera.replace(width=int(width), height=int(height))
+    check_range("--points", args.points, 1, camera.width * camera.height, integer=True)
+    cloud = pc.PointCloudSpec(
+        n_points=args.points, sampler=args.sampler, box_lo=vz.WORKSPACE_LO, box_hi=vz.WORKSPACE_HI
+    )
+    if not dataset.has_states:
+        raise ValueError(
+            f"--data {args.data!r} has no states.npz: a point-cloud policy renders its clouds "
+            "from the states (collect it again with benchmarks.collect, which records them)"
+        )
+    vz.check_dataset_view(camera, dataset)
+    return vz.VisionConfig(camera=camera, cloud=cloud)
+
+
+def _configs(args: argparse.Namespace, obs_dim: int, action_dim: int, vision=None):
     policy_config = cfg.policy_config(
-        args.config, obs_dim=obs_dim, action_dim=action_dim, kind=args.policy
+        args.config, obs_dim=obs_dim, action_dim=action_dim, kind=args.policy, vision=vision
     )
     overrides = {"seed": args.seed}
     for flag, field in (
@@ -76,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         dataset = load_dataset(args.data)
         if dataset.meta["task"] != args.task:
             raise ValueError(f"--task {args.task!r} but the dataset is of {dataset.meta['task']!r}")
-        policy_config, train_config = _configs(args, dataset.obs_dim, dataset.action_dim)
+        vision = _vision(args, dataset)
+        policy_config, train_config = _configs(args, dataset.obs_dim, dataset.action_dim, vision)
         if args.export is not None and Path(args.export).exists():
             raise ValueError(f"--export {args.export!r} already exists")
     except ValueError as err:

@@ -28,6 +28,7 @@ from collections.abc import Mapping
 from types import MappingProxyType
 from typing import Any
 
+from dpadapt_jax.vision import VisionConfig
 from envs.checks import check_range
 
 POLICY_KINDS = ("diffusion", "bc")
@@ -95,6 +96,8 @@ class PolicyConfig(_ConfigMixin):
     ddim_eta: float = 0.0
     clip_sample: bool = True
     bc_hidden_dims: tuple[int, ...] = (256, 256, 256)
+    # What a point-cloud policy sees (camera, cloud, DP3 encoder); None: a state policy.
+    vision: VisionConfig | None = None
 
     # Fields that only change inference: a checkpoint may be loaded with other values.
     INFERENCE_FIELDS = ("num_inference_steps", "ddim_eta", "clip_sample")
@@ -142,11 +145,36 @@ class PolicyConfig(_ConfigMixin):
         if not isinstance(self.clip_sample, bool):
             _fail("clip_sample", self.clip_sample, "True or False")
         _check_dims("bc_hidden_dims", self.bc_hidden_dims, 1)
+        if self.vision is not None:
+            if not isinstance(self.vision, VisionConfig):
+                _fail("vision", self.vision, "a VisionConfig or None")
+            rule = f"at most obs_dim={self.obs_dim}"
+            check_range("vision.state_size", self.vision.state_size, 1, self.obs_dim, rule=rule)
 
     @property
     def obs_cond_dim(self) -> int:
-        """To * Do, the flattened observation history that conditions the network."""
+        """The global condition's size: To * Do, the flattened observation history, or for a
+        point-cloud policy To * (cloud feature + robot-state feature)."""
+        if self.vision is not None:
+            return self.n_obs_steps * self.vision.frame_feature_dim
         return self.n_obs_steps * self.obs_dim
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict; ``vision`` appears only when set (state policies' dicts, and so
+        their checkpoints, are as they were before point clouds)."""
+        out = super().to_dict()
+        if self.vision is None:
+            out.pop("vision")
+        else:
+            out["vision"] = self.vision.to_dict()
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]):
+        data = dict(data)
+        if data.get("vision") is not None:
+            data["vision"] = VisionConfig.from_dict(data["vision"])
+        return super().from_dict(data)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

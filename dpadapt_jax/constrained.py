@@ -35,7 +35,7 @@ from dpadapt_jax import safety
 from dpadapt_jax.config import PolicyConfig
 from dpadapt_jax.diffusion import DDIMStep
 from dpadapt_jax.methods import MethodSwitch
-from dpadapt_jax.policy import executed_actions, sample_normalized_chunk
+from dpadapt_jax.policy import executed_actions, observation_condition, sample_normalized_chunk
 from dpadapt_jax.safety import DISPLACEMENT_DIMS
 from envs.tasks.layout import ObsLayout
 
@@ -240,6 +240,8 @@ def constrained_predict(
     *,
     layout: ObsLayout = ObsLayout(),  # noqa: B008 (frozen, hashable)
     settings: proj.ProjectionSettings = proj.ProjectionSettings(),  # noqa: B008
+    clouds: jax.Array | None = None,
+    cloud_ok: jax.Array | None = None,
 ) -> tuple[jax.Array, InferenceStats]:
     """Algorithm 1: adapted observations -> constrained DDIM -> actions for the new robot.
 
@@ -260,6 +262,8 @@ def constrained_predict(
       switch: `MethodSwitch` [K masks].
       context: `InferenceContext`.
       layout: `ObsLayout` of the observations; settings: `ProjectionSettings`.
+      clouds, cloud_ok: a point-cloud policy's frames [To, N, 3] and [To, N] (the robot
+        state it reads is adapted as the state policies' is; the picture is not).
 
     Returns:
       (actions [H, Da] in data units for the new robot, `InferenceStats`).
@@ -281,7 +285,8 @@ def constrained_predict(
     obs_in, obs_clamps = jax.vmap(ad.adapt_observation, in_axes=(0, None, None, None, None))(
         obs_history, params_eff, context.grasped, context.rotation_on, layout
     )
-    obs_cond = nz.normalize(normalizer.obs, obs_in).reshape(-1)
+    obs_norm = nz.normalize(normalizer.obs, obs_in)
+    obs_cond = observation_condition(config, params, obs_norm, clouds, cloud_ok)
     obs_now = obs_history[-1]
 
     if config.kind == "bc":

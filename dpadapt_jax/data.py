@@ -7,7 +7,13 @@ A dataset is a directory holding
   concatenated steps, strictly increasing, last == N (Diffusion Policy's replay-buffer layout);
 - ``meta.json``: a dict with at least ``REQUIRED_META`` keys, plus ``num_steps``,
   ``num_episodes`` and ``dataset_sha256`` (of ``dataset.npz``) that ``save_dataset`` adds and
-  ``load_dataset`` checks, so a half-replaced or corrupted pair is an error, not silent data.
+  ``load_dataset`` checks, so a half-replaced or corrupted pair is an error, not silent data;
+- optionally ``states.npz`` with ``data/qpos`` float32 [N, nq] and ``data/qvel`` [N, nv]: the
+  MuJoCo state each observation was made from, pinned by ``states_sha256`` in ``meta.json``.
+  Observations that are rendered (point clouds of any camera) are made from these when a
+  policy trains, so a dataset never stores images and serves every camera configuration.
+  A dataset without them trains state policies only. `attach_states` adds them to an
+  existing dataset (``benchmarks.tools.attach_states`` reproduces the collection first).
 
 Windows follow Diffusion Policy's ``SequenceSampler``: H consecutive steps of one episode,
 starting from -(To - 1) to L - H + (Ta - 1) within an episode of length L, with out-of-episode
@@ -33,18 +39,27 @@ from dpadapt_jax.files import write_atomic, write_json
 
 DATA_FILE = "dataset.npz"
 META_FILE = "meta.json"
+STATES_FILE = "states.npz"
+STATE_KEYS = ("data/qpos", "data/qvel")
 REQUIRED_META = ("task", "robot", "gripper", "seed", "control_hz", "code_version")
 _KEYS = {"data/obs": np.float32, "data/action": np.float32, "meta/episode_ends": np.int64}
 
 
 @dataclasses.dataclass(frozen=True)
 class Dataset:
-    """obs [N, Do] float32, action [N, Da] float32, episode_ends [E] int64, meta dict."""
+    """obs [N, Do] float32, action [N, Da] float32, episode_ends [E] int64, meta dict;
+    qpos [N, nq] and qvel [N, nv] float32, or None where the dataset has no states."""
 
     obs: np.ndarray
     action: np.ndarray
     episode_ends: np.ndarray
     meta: Mapping[str, Any]
+    qpos: np.ndarray | None = None
+    qvel: np.ndarray | None = None
+
+    @property
+    def has_states(self) -> bool:
+        return self.qpos is not None
 
     @property
     def obs_dim(self) -> int:
@@ -86,22 +101,48 @@ def _check_arrays(obs: np.ndarray, action: np.ndarray, episode_ends: np.ndarray)
             raise ValueError(f"{key} holds NaN or inf")
 
 
+def _check_states(qpos: np.ndarray, qvel: np.ndarray, steps: int) -> None:
+    for key, value in zip(STATE_KEYS, (qpos, qvel), strict=True):
+        if value.dtype != np.float32 or value.ndim != 2 or value.shape[0] != steps:
+            raise ValueError(
+                f"{key} has dtype {value.dtype} and shape {value.shape}: expected float32 "
+                f"[{steps}, n], one row per step"
+            )
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"{key} holds NaN or inf")
+
+
+def _write_states(directory: Path, qpos, qvel, steps: int) -> str:
+    """Writes ``states.npz`` atomically; returns its sha256."""
+    qpos, qvel = np.asarray(qpos), np.asarray(qvel)
+    _check_states(qpos, qvel, steps)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **dict(zip(STATE_KEYS, (qpos, qvel), strict=True)))
+    write_atomic(directory / STATES_FILE, buf.getvalue())
+    return _sha256(directory / STATES_FILE)
+
+
 def save_dataset(
     directory: str | os.PathLike,
     obs: np.ndarray,
     action: np.ndarray,
     episode_ends: np.ndarray,
     meta: Mapping[str, Any],
+    qpos: np.ndarray | None = None,
+    qvel: np.ndarray | None = None,
 ) -> Path:
     """Write a dataset (shapes in the module docstring); returns the directory.
 
     Each file goes to a temporary name in ``directory`` and is then renamed over the target,
     so a crash leaves the previous files or the new ones, and ``meta.json`` (written last)
-    pins the content hash of ``dataset.npz``.
+    pins the content hashes of ``dataset.npz`` and, with ``qpos`` and ``qvel``, of
+    ``states.npz``.
     """
     obs, action = np.asarray(obs), np.asarray(action)
     episode_ends = np.asarray(episode_ends)
     _check_arrays(obs, action, episode_ends)
+    if (qpos is None) != (qvel is None):
+        raise ValueError("qpos and qvel go together: give both or neither")
     missing = [k for k in REQUIRED_META if k not in meta]
     if missing:
         raise ValueError(f"meta lacks required keys {missing}")
@@ -111,15 +152,28 @@ def save_dataset(
 
     buf = io.BytesIO()
     np.savez(buf, **{"data/obs": obs, "data/action": action, "meta/episode_ends": episode_ends})
+    states_sha = None if qpos is None else _write_states(directory, qpos, qvel, obs.shape[0])
     write_atomic(data_path, buf.getvalue())
     full_meta = {
-        **meta,
+        **{k: v for k, v in meta.items() if k != "states_sha256"},
         "num_steps": int(obs.shape[0]),
         "num_episodes": int(episode_ends.size),
         "dataset_sha256": _sha256(data_path),
     }
+    if states_sha is not None:
+        full_meta["states_sha256"] = states_sha
     write_json(directory / META_FILE, full_meta, sort_keys=True)
     return directory
+
+
+def attach_states(directory: str | os.PathLike, qpos: np.ndarray, qvel: np.ndarray) -> None:
+    """Adds (or replaces) the states of an existing dataset, leaving ``dataset.npz`` (and so
+    its fingerprint) as it is. The caller vouches that the states are those of its steps
+    (``benchmarks.tools.attach_states`` reproduces the collection and compares)."""
+    dataset = load_dataset(directory)
+    directory = Path(directory)
+    sha = _write_states(directory, qpos, qvel, dataset.obs.shape[0])
+    write_json(directory / META_FILE, {**dataset.meta, "states_sha256": sha}, sort_keys=True)
 
 
 def _sha256(path: Path) -> str:
@@ -165,7 +219,35 @@ def load_dataset(directory: str | os.PathLike) -> Dataset:
         raise ValueError(f"{data_path}: {err}") from None
     if meta.get("num_steps") != obs.shape[0] or meta.get("num_episodes") != ends.size:
         raise ValueError(f"{meta_path}: num_steps / num_episodes disagree with {DATA_FILE}")
-    return Dataset(obs=obs, action=action, episode_ends=ends, meta=meta)
+    qpos = qvel = None
+    if "states_sha256" in meta:
+        qpos, qvel = _load_states(directory, meta["states_sha256"], obs.shape[0])
+    return Dataset(obs=obs, action=action, episode_ends=ends, meta=meta, qpos=qpos, qvel=qvel)
+
+
+def _load_states(directory: Path, sha: str, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    path = directory / STATES_FILE
+    if not path.is_file():
+        raise ValueError(
+            f"dataset {str(directory)!r} names states ({META_FILE}) but lacks {path.name}"
+        )
+    if _sha256(path) != sha:
+        raise ValueError(
+            f"{path} does not match the states_sha256 in {META_FILE} (corrupt or stale)"
+        )
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            missing = [k for k in STATE_KEYS if k not in npz.files]
+            if missing:
+                raise ValueError(f"{path} lacks arrays {missing} (has {npz.files})")
+            qpos, qvel = (npz[k] for k in STATE_KEYS)
+    except (OSError, EOFError, zipfile.BadZipFile) as err:
+        raise ValueError(f"{path}: unreadable ({err})") from None
+    try:
+        _check_states(qpos, qvel, steps)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+    return qpos, qvel
 
 
 def window_indices(

@@ -1,7 +1,8 @@
 """The methods of the results tables: the registry and the method switch.
 
-`METHODS` names every row of the tables (docs/design.md section 9): the diffusion rows
-(`DIFFUSION_METHODS`) share one denoiser and differ only in their `MethodSwitch`, ``bc`` is a
+`METHODS` names every row of the tables (docs/design.md section 9): the diffusion rows of one
+trained policy (`POLICIES`: the state policy's `DIFFUSION_METHODS`, the point-cloud policy's
+``dp3`` rows) share its denoiser and differ only in their `MethodSwitch`, ``bc`` is a
 different network (one forward pass) and ``oracle`` the scripted expert. A `MethodSwitch` is
 the method as traced arrays (adaptation on/off, the DDIM steps that project, the steps that
 take a guidance step), so one compiled program serves every diffusion method: ``jax.vmap``
@@ -35,6 +36,27 @@ _GUIDANCE_MODES = ("none", "last")
 
 
 @dataclasses.dataclass(frozen=True)
+class PolicySource:
+    """A trained policy that method rows run: its network kind, whether it sees point
+    clouds (``PolicyConfig.vision``), and the sweep flag that names its checkpoint (default
+    ``results/policies/TASK/<name>``)."""
+
+    kind: str
+    vision: bool
+    flag: str
+
+
+POLICIES: Mapping[str, PolicySource] = MappingProxyType(
+    {
+        "diffusion": PolicySource("diffusion", False, "--checkpoint"),
+        "dp3": PolicySource("diffusion", True, "--dp3-checkpoint"),
+        "bc": PolicySource("bc", False, "--bc-checkpoint"),
+        "oracle": PolicySource("oracle", False, ""),
+    }
+)
+
+
+@dataclasses.dataclass(frozen=True)
 class MethodSpec:
     """One row of the results tables.
 
@@ -47,6 +69,9 @@ class MethodSpec:
         final sample only) or "all".
       guidance: "none" or "last" (a constraint-gradient step in the last k_proj steps).
       description: one line for tables.
+      policy: which trained policy the row runs, a key of `POLICIES` (default: its kind):
+        the diffusion rows share the state policy ("diffusion") or the point-cloud one
+        ("dp3"); one policy's rows differ only in their switches.
     """
 
     name: str
@@ -55,10 +80,16 @@ class MethodSpec:
     projection: str = "none"
     guidance: str = "none"
     description: str = ""
+    policy: str = ""
 
     def __post_init__(self):
         if self.kind not in KINDS:
             raise ValueError(f"kind={self.kind!r} is unknown: allowed {KINDS}")
+        if not self.policy:
+            object.__setattr__(self, "policy", self.kind)
+        if self.policy not in POLICIES or POLICIES[self.policy].kind != self.kind:
+            allowed = [name for name, p in POLICIES.items() if p.kind == self.kind]
+            raise ValueError(f"policy={self.policy!r} for kind {self.kind!r}: allowed {allowed}")
         if self.projection not in _PROJECTION_MODES:
             raise ValueError(f"projection={self.projection!r}: allowed {_PROJECTION_MODES}")
         if self.guidance not in _GUIDANCE_MODES:
@@ -98,12 +129,33 @@ METHODS: Mapping[str, MethodSpec] = MappingProxyType(
                 guidance="last",
                 description="adaptation + constraint-gradient guidance",
             ),
+            MethodSpec(
+                "dp3",
+                "diffusion",
+                False,
+                description="point-cloud diffusion policy (DP3) as trained",
+                policy="dp3",
+            ),
+            MethodSpec(
+                "dp3_ap",
+                "diffusion",
+                True,
+                "last",
+                description="DP3 with adaptation + projection",
+                policy="dp3",
+            ),
             MethodSpec("bc", "bc", False, description="deterministic MLP behaviour cloning"),
             MethodSpec("oracle", "oracle", False, description="scripted expert, true geometry"),
         )
     }
 )
-DIFFUSION_METHODS = tuple(name for name, m in METHODS.items() if m.kind == "diffusion")
+# The rows of the state diffusion policy (the point-cloud policy's: `methods_of("dp3")`).
+DIFFUSION_METHODS = tuple(name for name, m in METHODS.items() if m.policy == "diffusion")
+
+
+def methods_of(policy: str) -> tuple[str, ...]:
+    """The rows that run trained policy ``policy`` (a key of `POLICIES`)."""
+    return tuple(name for name, m in METHODS.items() if m.policy == policy)
 
 
 def get_method(name: str) -> MethodSpec:

@@ -18,6 +18,7 @@ from dpadapt_jax import normalizer as nz
 from dpadapt_jax.bc import BCMLP
 from dpadapt_jax.config import PolicyConfig
 from dpadapt_jax.diffusion import Hook, cosine_schedule, ddim_sample
+from dpadapt_jax.dp3 import PointCloudCondition
 from dpadapt_jax.unet import ConditionalUnet1D
 
 
@@ -36,16 +37,69 @@ def make_model(config: PolicyConfig) -> nn.Module:
     )
 
 
+def make_encoder(config: PolicyConfig) -> PointCloudCondition:
+    """DP3's encoder of a point-cloud policy (``config.vision`` must be set)."""
+    v = config.vision
+    return PointCloudCondition(
+        point_channels=v.point_channels, out_dim=v.point_out_dim, state_dims=v.state_mlp_dims
+    )
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def init_params(config: PolicyConfig, key: jax.Array) -> Any:
-    """Fresh network parameters (a pytree of float32 arrays); jitted, as eager flax init
-    dispatches (and compiles) op by op."""
+    """Fresh parameters (a pytree of float32 arrays); jitted, as eager flax init dispatches
+    (and compiles) op by op. A point-cloud policy's are ``{"network": ..., "encoder": ...}``
+    (the denoiser or MLP, and DP3's encoder, trained together)."""
     cond = jnp.zeros((1, config.obs_cond_dim), jnp.float32)
     model = make_model(config)
+    k_net, k_enc = jax.random.split(key) if config.vision is not None else (key, None)
     if config.kind == "diffusion":
         chunk = jnp.zeros((1, config.horizon, config.action_dim), jnp.float32)
-        return model.init(key, chunk, jnp.zeros((1,), jnp.int32), cond)
-    return model.init(key, cond)
+        net = model.init(k_net, chunk, jnp.zeros((1,), jnp.int32), cond)
+    else:
+        net = model.init(k_net, cond)
+    if config.vision is None:
+        return net
+    v, to = config.vision, config.n_obs_steps
+    clouds = jnp.zeros((1, to, v.cloud.n_points, 3), jnp.float32)
+    ok = jnp.ones((1, to, v.cloud.n_points), bool)
+    state = jnp.zeros((1, to, v.state_size), jnp.float32)
+    return {"network": net, "encoder": make_encoder(config).init(k_enc, clouds, ok, state)}
+
+
+def network_params(config: PolicyConfig, params: Any) -> Any:
+    """The denoiser's (or BC MLP's) part of ``params``."""
+    return params if config.vision is None else params["network"]
+
+
+def observation_condition(
+    config: PolicyConfig,
+    params: Any,
+    obs_norm: jax.Array,
+    clouds: jax.Array | None = None,
+    cloud_ok: jax.Array | None = None,
+) -> jax.Array:
+    """The global condition [..., obs_cond_dim] of normalized observations [..., To, Do].
+
+    A state policy flattens them. A point-cloud policy encodes each frame's cloud
+    ([..., To, N, 3] world frame, ok [..., To, N]; mapped from its crop box to [-1, 1]) and
+    the robot-state part of its observation with DP3's encoder; leading axes are a batch.
+    """
+    if config.vision is None:
+        return obs_norm.reshape(*obs_norm.shape[:-2], config.obs_cond_dim)
+    if clouds is None or cloud_ok is None:
+        raise ValueError("a point-cloud policy needs clouds and cloud_ok")
+    lead = obs_norm.shape[:-2]
+    state = obs_norm[..., : config.vision.state_size]
+    clouds = config.vision.normalize_points(clouds)
+    flat = (-1, config.n_obs_steps)
+    cond = make_encoder(config).apply(
+        params["encoder"],
+        clouds.reshape(*flat, *clouds.shape[-2:]),
+        cloud_ok.reshape(*flat, cloud_ok.shape[-1]),
+        state.reshape(*flat, state.shape[-1]),
+    )
+    return cond.reshape(*lead, config.obs_cond_dim)
 
 
 def sample_normalized_chunk(
@@ -59,7 +113,8 @@ def sample_normalized_chunk(
     context: Any = None,
     hook_state: Any = None,
 ) -> jax.Array | tuple[jax.Array, Any]:
-    """Normalized chunk [H, Da] for a normalized, flattened observation history [To*Do].
+    """Normalized chunk [H, Da] for the global condition [obs_cond_dim]
+    (`observation_condition`: for a state policy the normalized, flattened history).
 
     Diffusion: K DDIM steps from noise drawn from ``key`` (hook contract in
     ``dpadapt_jax.diffusion``; the hook sees normalized chunks, so a hook that needs data
@@ -67,6 +122,7 @@ def sample_normalized_chunk(
     stateful and ``(chunk, hook_state)`` is returned. BC: one forward pass; a hook is an error.
     """
     model = make_model(config)
+    params = network_params(config, params)
     if config.kind == "bc":
         if hook is not None or hook_mask is not None or hook_state is not None:
             raise ValueError("the bc policy has no denoising steps: hook must be None")
@@ -102,12 +158,16 @@ def predict_action(
     hook: Hook | None = None,
     hook_mask: jax.Array | None = None,
     context: Any = None,
+    clouds: jax.Array | None = None,
+    cloud_ok: jax.Array | None = None,
 ) -> jax.Array:
-    """Action chunk [H, Da] in data units for obs_history [To, Do] in data units."""
+    """Action chunk [H, Da] in data units for obs_history [To, Do] in data units (and, for a
+    point-cloud policy, the frames' clouds [To, N, 3] and ok [To, N])."""
     expected = (config.n_obs_steps, config.obs_dim)
     if obs_history.shape != expected:
         raise ValueError(f"obs_history has shape {obs_history.shape}, expected {expected}")
-    obs_cond = nz.normalize(normalizer.obs, obs_history).reshape(-1)
+    obs_norm = nz.normalize(normalizer.obs, obs_history)
+    obs_cond = observation_condition(config, params, obs_norm, clouds, cloud_ok)
     chunk = sample_normalized_chunk(
         config, params, obs_cond, key, hook=hook, hook_mask=hook_mask, context=context
     )

@@ -35,6 +35,7 @@ from dpadapt_jax import constrained, safety
 from dpadapt_jax import normalizer as nz
 from dpadapt_jax import projection as proj
 from dpadapt_jax.config import PolicyConfig
+from dpadapt_jax.vision import frames_from_qpos
 from envs.grippers import BASE_GRIPPER, GripperSpec, get_gripper
 from envs.tasks import outcomes as oc
 from envs.tasks.base import Task
@@ -157,6 +158,21 @@ def policy_actor(
     selecting = oracle or n_policies > 1
     layout = env.obs_layout
     to, ta = (configs[0].n_obs_steps, configs[0].n_action_steps) if configs else (1, 1)
+    # The cameras the policies read (each rendered once a decision, for every policy that
+    # reads it); with any, the history keeps each step's MuJoCo positions beside its
+    # observation, and a decision renders its To frames from them.
+    visions = tuple(dict.fromkeys(c.vision for c in configs if c.vision is not None))
+
+    def observe(state):
+        return state.obs, state.data.qpos
+
+    def render(state, qpos_history, key):
+        m = env.model_at(state.config)
+        frames = {}
+        for j, vision in enumerate(visions):
+            k = jax.random.fold_in(key, j)
+            frames[vision] = frames_from_qpos(vision, m, state.data, qpos_history, k)
+        return frames
 
     def prepare(shared, configs_b, inputs):
         if inputs["context"] is not None:
@@ -172,6 +188,10 @@ def policy_actor(
             return jnp.zeros((ta, env.action_size), jnp.float32), carry
         params, normalizers, _, width = shared
         k_policy, total, n_run = carry
+        frames = {}
+        if visions:
+            history, qpos_history = history
+            frames = render(state, qpos_history, jax.random.fold_in(k_policy, _RENDER_STREAM + i))
         source = inputs["source"]
         opening = state.obs[layout.width]
         closed_on = (opening >= oc.MISS_RATIO * width) & (opening <= width + oc.RELEASE_MARGIN)
@@ -191,6 +211,7 @@ def policy_actor(
                 ctx,
                 layout=layout,
                 settings=settings,
+                **_scene_inputs(frames, config.vision),
             )
             for config, p, nrm in zip(configs, params, normalizers, strict=True)
         ]
@@ -223,7 +244,20 @@ def policy_actor(
         act=act if oracle else None,
         split_key=True,
         prepare=prepare,
+        observe=observe if visions else None,
     )
+
+
+# Render keys of decision i come from fold_in(policy key, _RENDER_STREAM + i), a stream apart
+# from the DDIM noise keys fold_in(policy key, i) (episodes are far shorter than this).
+_RENDER_STREAM = 1 << 20
+
+
+def _scene_inputs(frames: dict, vision) -> dict:
+    if vision is None:
+        return {}
+    clouds, ok = frames[vision]
+    return {"clouds": clouds, "cloud_ok": ok}
 
 
 def make_rollout(

@@ -34,7 +34,7 @@ from dpadapt_jax.config import PolicyConfig, TrainConfig
 from dpadapt_jax.data import Dataset, load_dataset, window_indices
 from dpadapt_jax.diffusion import cosine_schedule, ddpm_loss
 from dpadapt_jax.files import portable_path, write_atomic
-from dpadapt_jax.policy import init_params, make_model
+from dpadapt_jax.policy import init_params, make_model, network_params, observation_condition
 from envs.checks import check_range
 
 LOG_FILE = "log.jsonl"
@@ -52,11 +52,15 @@ class TrainState:
 
 @struct.dataclass
 class TrainData:
-    """Normalized obs [N, Do], normalized action [N, Da], window step indices int32 [W, H]."""
+    """Normalized obs [N, Do], normalized action [N, Da], window step indices int32 [W, H];
+    for a point-cloud policy the clouds [N, n_points, 3] and ok [N, n_points] of every step
+    (rendered from the dataset's states), else None."""
 
     obs: jax.Array
     action: jax.Array
     windows: jax.Array
+    clouds: jax.Array | None = None
+    cloud_ok: jax.Array | None = None
 
 
 def learning_rate_schedule(config: TrainConfig) -> optax.Schedule:
@@ -106,9 +110,16 @@ def make_train_state(policy_config: PolicyConfig, train_config: TrainConfig) -> 
 
 
 def make_train_data(
-    policy_config: PolicyConfig, dataset: Dataset, normalizer: nz.PolicyNormalizer
+    policy_config: PolicyConfig,
+    dataset: Dataset,
+    normalizer: nz.PolicyNormalizer,
+    clouds: Any = None,
+    cloud_ok: Any = None,
 ) -> TrainData:
-    """Normalize the whole dataset once and precompute the windows (numpy), as device arrays."""
+    """Normalize the whole dataset once and precompute the windows (numpy), as device arrays
+    (with a point-cloud policy's ``clouds`` and ``cloud_ok`` of every step)."""
+    if (policy_config.vision is not None) != (clouds is not None):
+        raise ValueError("clouds go with a point-cloud policy (policy_config.vision), only")
     windows = window_indices(
         dataset.episode_ends,
         policy_config.horizon,
@@ -119,28 +130,40 @@ def make_train_data(
         obs=nz.normalize(normalizer.obs, jnp.asarray(dataset.obs)),
         action=nz.normalize(normalizer.action, jnp.asarray(dataset.action)),
         windows=jnp.asarray(windows),
+        clouds=None if clouds is None else jnp.asarray(clouds, jnp.float32),
+        cloud_ok=None if cloud_ok is None else jnp.asarray(cloud_ok, bool),
     )
 
 
 def sample_batch(
     policy_config: PolicyConfig, data: TrainData, key: jax.Array, batch_size: int
-) -> tuple[jax.Array, jax.Array]:
-    """B windows drawn uniformly with replacement -> (obs_cond [B, To*Do], action [B, H, Da])."""
+) -> tuple[tuple[Any, Any, Any], jax.Array]:
+    """B windows drawn uniformly with replacement -> ((obs [B, To, Do], clouds [B, To, N, 3],
+    ok [B, To, N]), action [B, H, Da]); the clouds are None for a state policy."""
     rows = jax.random.randint(key, (batch_size,), 0, data.windows.shape[0])
     steps = data.windows[rows]
-    obs = data.obs[steps[:, : policy_config.n_obs_steps]]
-    return obs.reshape(batch_size, -1), data.action[steps]
+    frames = steps[:, : policy_config.n_obs_steps]
+    if data.clouds is None:
+        inputs = (data.obs[frames], None, None)
+    else:
+        inputs = (data.obs[frames], data.clouds[frames], data.cloud_ok[frames])
+    return inputs, data.action[steps]
 
 
 def loss_fn(
     policy_config: PolicyConfig,
     params: Any,
-    obs_cond: jax.Array,
+    inputs: tuple[Any, Any, Any],
     action: jax.Array,
     key: jax.Array,
 ) -> jax.Array:
-    """Diffusion: eps-MSE at uniform timesteps; BC: chunk MSE. Scalar float32."""
+    """Diffusion: eps-MSE at uniform timesteps; BC: chunk MSE. Scalar float32.
+
+    ``inputs`` is `sample_batch`'s (obs, clouds, ok): the condition is made inside, so a
+    point-cloud policy's encoder trains with the network."""
     model = make_model(policy_config)
+    obs_cond = observation_condition(policy_config, params, *inputs)
+    params = network_params(policy_config, params)
     if policy_config.kind == "bc":
         return bc_loss(lambda c: model.apply(params, c), obs_cond, action)
     schedule = cosine_schedule(policy_config.num_train_timesteps)
@@ -164,12 +187,12 @@ def train_step(
     """
     key = jax.random.fold_in(_keys(train_config)[1], state.step)
     key_batch, key_loss = jax.random.split(key)
-    obs_cond, action = sample_batch(policy_config, data, key_batch, train_config.batch_size)
+    inputs, action = sample_batch(policy_config, data, key_batch, train_config.batch_size)
     if mesh is not None:
         split = NamedSharding(mesh, PartitionSpec(sharding.AXIS))
-        obs_cond, action = jax.lax.with_sharding_constraint((obs_cond, action), split)
+        inputs, action = jax.lax.with_sharding_constraint((inputs, action), split)
     loss, grads = jax.value_and_grad(functools.partial(loss_fn, policy_config))(
-        state.params, obs_cond, action, key_loss
+        state.params, inputs, action, key_loss
     )
     optimizer = make_optimizer(train_config)
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
@@ -235,6 +258,24 @@ def read_log(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+def render_dataset(
+    policy_config: PolicyConfig, dataset: Dataset, seed: int = 0, progress: bool = False
+) -> tuple[Any, Any]:
+    """The clouds [N, n_points, 3] and ok [N, n_points] of every step of ``dataset``, rendered
+    from its states in the scene it was collected in (its task, robot, gripper and task
+    config, as ``meta.json`` records them) with ``policy_config.vision``'s camera."""
+    from dpadapt_jax.vision import dataset_clouds, dataset_scene
+
+    env = dataset_scene(dataset.meta)
+    nq = env.mj_models[0].nq
+    if dataset.qpos.shape[1] != nq:
+        raise ValueError(f"the dataset's qpos has {dataset.qpos.shape[1]} entries, its scene {nq}")
+    d = jax.tree_util.tree_map(lambda x: x[0], env.init_data)
+    return dataset_clouds(
+        policy_config.vision, env.model_at(0), d, dataset.qpos, seed=seed, progress=progress
+    )
+
+
 def train(
     policy_config: PolicyConfig,
     train_config: TrainConfig,
@@ -266,6 +307,12 @@ def train(
             raise ValueError(
                 f"policy_config.{name}={getattr(policy_config, name)} but the dataset has {have}"
             )
+    if policy_config.vision is not None and not dataset.has_states:
+        raise ValueError(
+            f"dataset {portable_path(dataset_dir)} has no states.npz: a point-cloud policy "
+            "renders its clouds from the states of every step (collect the dataset again "
+            "with benchmarks.collect, which records them)"
+        )
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"out_dir {str(out_dir)!r} exists and is not a directory")
@@ -292,7 +339,11 @@ def train(
     # that a resumed run reuses the compiled step instead of compiling it again.
     placement = jax.local_devices()[0] if mesh is None else NamedSharding(mesh, PartitionSpec())
     state = jax.device_put(state, placement)
-    data = jax.device_put(make_train_data(policy_config, dataset, normalizer), placement)
+    clouds = cloud_ok = None
+    if policy_config.vision is not None:
+        clouds, cloud_ok = render_dataset(policy_config, dataset, train_config.seed, progress)
+    data = make_train_data(policy_config, dataset, normalizer, clouds, cloud_ok)
+    data = jax.device_put(data, placement)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / LOG_FILE
     start = int(state.step)

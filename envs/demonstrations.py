@@ -19,12 +19,21 @@ from envs.tasks import outcomes as oc
 from envs.tasks.base import ACTION_SIZE, Task
 from envs.unroll import episode_keys, make_scripted_rollout
 
+# Collection field -> the rollout trace it comes from (every step before its action).
+_STEP_FIELDS = {
+    "obs": "obs_before",
+    "action": "action",
+    "qpos": "qpos_before",
+    "qvel": "qvel_before",
+}
+
 
 @dataclasses.dataclass(frozen=True)
 class Collection:
     """Expert demonstrations in the dataset layout.
 
     obs [N, Do] float32, action [N, 7] float32, episode_ends [E] int64 (kept episodes);
+    qpos [N, nq], qvel [N, nv] float32: the MuJoCo state each observation was made from;
     outcomes [episodes] codes of all episodes; lengths [episodes]; kept [episodes] bool;
     counts: outcome name -> count over all episodes; compile_s, run_s: wall times (s).
     """
@@ -32,6 +41,8 @@ class Collection:
     obs: np.ndarray
     action: np.ndarray
     episode_ends: np.ndarray
+    qpos: np.ndarray
+    qvel: np.ndarray
     outcomes: np.ndarray
     lengths: np.ndarray
     kept: np.ndarray
@@ -72,7 +83,8 @@ def collect_demonstrations(
     replay = jnp.zeros((batch, env.max_steps, ACTION_SIZE), dtype=jnp.float32)
     use_replay = jnp.zeros((batch,), dtype=bool)
     configs = jnp.full((batch,), config, dtype=jnp.int32)
-    obs, act, outcomes, lengths = [], [], [], []
+    steps = {name: [] for name in _STEP_FIELDS}
+    outcomes, lengths = [], []
     compile_s = run_s = 0.0
     bar = tqdm(total=episodes, desc=f"collect {env.name}", unit="ep", disable=not progress)
     for first in range(0, episodes, batch):
@@ -85,25 +97,25 @@ def collect_demonstrations(
         else:
             run_s += elapsed
         n = min(batch, episodes - first)
-        obs.append(np.asarray(out.trace["obs_before"][:n]))
-        act.append(np.asarray(out.trace["action"][:n]))
+        for name, field in _STEP_FIELDS.items():
+            steps[name].append(np.asarray(out.trace[field][:n]))
         outcomes.append(np.asarray(out.outcome[:n]))
         lengths.append(np.asarray(out.length[:n]))
         bar.update(n)
     bar.close()
-    obs_all, act_all = np.concatenate(obs), np.concatenate(act)
     outcomes_all, lengths_all = np.concatenate(outcomes), np.concatenate(lengths)
     kept = np.ones_like(outcomes_all, dtype=bool) if keep_failures else outcomes_all == oc.SUCCESS
     keep_to = np.minimum(lengths_all + tail, env.max_steps)
-    obs_k = [obs_all[i, : keep_to[i]] for i in np.flatnonzero(kept)]
-    act_k = [act_all[i, : keep_to[i]] for i in np.flatnonzero(kept)]
-    ends = np.cumsum([len(o) for o in obs_k]).astype(np.int64)
-    do = env.observation_size
+    kept_idx = np.flatnonzero(kept)
+    arrays = {}
+    for name, parts in steps.items():
+        every = np.concatenate(parts)  # [episodes, T, ...]
+        pieces = [every[i, : keep_to[i]] for i in kept_idx]
+        empty = np.zeros((0, *every.shape[2:]), np.float32)
+        arrays[name] = np.concatenate(pieces).astype(np.float32) if pieces else empty
+    ends = np.cumsum(keep_to[kept_idx]).astype(np.int64)
     return Collection(
-        obs=np.concatenate(obs_k).astype(np.float32) if obs_k else np.zeros((0, do), np.float32),
-        action=np.concatenate(act_k).astype(np.float32)
-        if act_k
-        else np.zeros((0, ACTION_SIZE), np.float32),
+        **arrays,
         episode_ends=ends,
         outcomes=outcomes_all,
         lengths=lengths_all,

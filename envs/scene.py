@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 
 from envs import props
+from envs.cameras import HAND_CAMERA, SCENE_CAMERA, camera_mjcf
 from envs.checks import check_range
 from envs.grippers import GripperSpec, get_gripper
 from envs.robots import RobotSpec, _fmt, arm_actuators_mjcf, arm_mjcf, get_robot
@@ -151,10 +152,11 @@ def scene_mjcf(
   <worldbody>
     <light pos="0.5 0 1.5" dir="0 0 -1" directional="true"/>
     <camera name="front" pos="1.4 0 0.7" xyaxes="0 1 0 -0.4 0 0.9"/>
+    {camera_mjcf(SCENE_CAMERA)}
     <geom name="table" type="plane" size="1.0 1.0 0.01" pos="0.4 0 0" rgba="0.75 0.75 0.7 1"/>
     <geom class="visual" type="cylinder" size="0.08 0.01" pos="{_fmt(spec.base_pos)}"
           rgba="0.2 0.2 0.2 1"/>
-    {arm_mjcf(spec, props.gripper_mjcf(g))}
+    {arm_mjcf(spec, props.gripper_mjcf(g) + camera_mjcf(HAND_CAMERA, spec.mount_yaw))}
     {"".join(world)}
   </worldbody>
   <contact>

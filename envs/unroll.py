@@ -32,8 +32,19 @@ from envs.tasks.state import State
 
 # What a rollout can record at every control step (each [B, T, ...] in `Unroll.trace`):
 # the observation before the action and after the step, the action executed, the flange
-# height after the step, MuJoCo positions after the step, the controller's flange target.
-RECORDABLE = ("obs_before", "action", "obs", "flange_z", "qpos", "target")
+# height after the step, MuJoCo positions after the step, the controller's flange target,
+# and MuJoCo positions and velocities before the action (the state the observation before
+# it was made from: datasets keep it, so that any camera can be rendered from them later).
+RECORDABLE = (
+    "obs_before",
+    "action",
+    "obs",
+    "flange_z",
+    "qpos",
+    "target",
+    "qpos_before",
+    "qvel_before",
+)
 _MAX_PROGRAMS = 8  # compiled programs kept (30-60 s each to compile on CPU)
 _PROGRAMS: dict[tuple, Callable] = {}
 
@@ -49,14 +60,18 @@ class Actor:
         observation repeated at the start).
       init: ``(shared, inputs, state, key) -> carry`` at the episode's start; ``key`` is the
         actor's own episode key (see ``split_key``).
-      plan: ``(shared, inputs, state, history [To, Do], i, carry) -> (actions [Ta, Da],
-        carry)`` at decision ``i``.
+      plan: ``(shared, inputs, state, history, i, carry) -> (actions [Ta, Da], carry)`` at
+        decision ``i``; ``history`` holds the last To frames of ``observe`` (each leaf
+        [To, ...]; the observations [To, Do] by default).
       act: ``(shared, inputs, state, action [Da]) -> action`` at every step, or None (the
         planned action as it is).
       split_key: reset with the first half of ``jax.random.split(rng)`` and give the actor
         the second (the policies' episodes); else reset with ``rng`` itself.
       prepare: ``(shared, configs [B], inputs) -> inputs`` once per batch inside the
         program, before the episodes are mapped (e.g. gather per-gripper tables), or None.
+      observe: ``state -> frame`` (a pytree) kept for the history at every step, or None
+        (``state.obs``): e.g. the MuJoCo positions too, from which a decision renders the
+        camera frames it reads.
     """
 
     key: Hashable
@@ -67,6 +82,7 @@ class Actor:
     act: Callable | None = None
     split_key: bool = False
     prepare: Callable | None = None
+    observe: Callable | None = None
 
 
 @struct.dataclass
@@ -140,11 +156,12 @@ def compile_rollout(
     n_steps = n_chunks * ta
     flange_z = env.obs_layout.flange_z
     count = [0]
+    observe = actor.observe or (lambda s: s.obs)
 
     def episode(shared, rng, config, inputs):
         k_reset, k_act = episode_keys_split(rng) if actor.split_key else (rng, rng)
         state = env.reset(k_reset, config)
-        history = jnp.repeat(state.obs[None], to, axis=0)
+        history = jax.tree_util.tree_map(lambda x: jnp.repeat(x[None], to, axis=0), observe(state))
         carry = actor.init(shared, inputs, state, k_act)
         stop = inputs["freeze"] if freeze is None else freeze
 
@@ -163,11 +180,15 @@ def compile_rollout(
                     flange_z=new.obs[flange_z],
                     qpos=new.data.qpos,
                     target=new.ctrl.pos,
+                    qpos_before=s.data.qpos,
+                    qvel_before=s.data.qvel,
                 )
-                return new, (new.obs, {field: every[field] for field in record})
+                return new, (observe(new), {field: every[field] for field in record})
 
-            state, (obs, trace) = jax.lax.scan(step_body, state, actions)
-            history = jnp.concatenate([history, obs])[-to:]
+            state, (frames, trace) = jax.lax.scan(step_body, state, actions)
+            history = jax.tree_util.tree_map(
+                lambda h, f: jnp.concatenate([h, f])[-to:], history, frames
+            )
             return (state, history, carry), trace
 
         (final, _, carry), trace = jax.lax.scan(
@@ -228,17 +249,18 @@ def make_scripted_rollout(
     """A jitted ``run(rngs [B, 2], configs [B], replay [B, T, 7], use_replay [B]) -> Unroll``.
 
     `scripted_actor` for T = ``n_steps`` (default ``env.max_steps``) steps, recording the
-    observation before each action (``trace["obs_before"]``) and the action
-    (``trace["action"]``): the dataset's (obs, action) pairs. With ``run_on`` the physics of
-    a decided episode keeps running (outcomes stay latched): a traced input, so both share
-    one compiled program.
+    observation before each action (``trace["obs_before"]``), the action
+    (``trace["action"]``) and the MuJoCo state the observation was made from
+    (``trace["qpos_before"]``, ``trace["qvel_before"]``): the dataset's steps. With
+    ``run_on`` the physics of a decided episode keeps running (outcomes stay latched): a
+    traced input, so both share one compiled program.
     """
     n_steps = env.max_steps if n_steps is None else int(n_steps)
     run = compile_rollout(
         env,
         scripted_actor(env, n_steps),
         1,
-        record=("obs_before", "action"),
+        record=("obs_before", "action", "qpos_before", "qvel_before"),
         freeze=None,
         keep_final=True,
         name="scripted_rollout",

@@ -44,8 +44,13 @@ import envs  # noqa: E402,F401  (sets XLA_FLAGS before JAX creates its backend)
 SHARED_FIXTURES = ("smoke", "tiny_push_policy")
 SLOW_FIRST = ("smoke", "test_throughput.py", "tiny_push_policy", "test_rollout.py", "push_expert")
 # Files that compile the same programs (the in-process program cache of `envs.unroll` shares
-# them only within one worker): the push expert of test_experts and test_collect's runs.
-SHARED_PROGRAMS = {"test_collect.py": "push_expert", "test_experts.py": "push_expert"}
+# them only within one worker): the push expert of test_experts, test_collect's runs and the
+# collection that test_vision trains from.
+SHARED_PROGRAMS = {
+    "test_collect.py": "push_expert",
+    "test_experts.py": "push_expert",
+    "test_vision.py": "push_expert",
+}
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# The point-cloud policy's GPU run, in two parts (each inside one 10-minute device call):
+#
+#   bash benchmarks/perf/vision_gpu.sh train WORK OUT   # train DP3 on pick_place_g0_states
+#   bash benchmarks/perf/vision_gpu.sh eval  WORK OUT   # loop speed, case 1 with the dp3 rows
+#
+# WORK holds the training run, OUT what comes back: the exported policy as a tarball (unpack
+# it into results/policies/pick_place/, where the eval part and the sweep read it) and its
+# training log; then the throughput JSON and the sweep's CSV/MD/PNG/JSON. The state rows run
+# the shipped state policy.
+# Sizes shrink for a CPU rehearsal through the environment: STEPS (training steps, 18000),
+# BATCH (2048), SWEEP_EPISODES (100), GRIPPERS (G0..G5), TP_BATCH (4096, the throughput batch),
+# DATA (the dataset, results/datasets/pick_place_g0_states), DP3_POLICY (where eval reads the
+# policy, results/policies/pick_place/dp3).
+set -euo pipefail
+part=$1 work=$2 out=$3
+STEPS=${STEPS:-18000} BATCH=${BATCH:-2048} CKPT_EVERY=${CKPT_EVERY:-1000}
+SWEEP_EPISODES=${SWEEP_EPISODES:-100} GRIPPERS=${GRIPPERS:-G0,G1,G2,G3,G4,G5}
+TP_BATCH=${TP_BATCH:-4096} DATA=${DATA:-results/datasets/pick_place_g0_states}
+STATE_POLICY=results/policies/pick_place/diffusion
+DP3_POLICY=${DP3_POLICY:-results/policies/pick_place/dp3}
+mkdir -p "$work" "$out"
+if [ "$part" = train ]; then
+  echo "== train dp3 $(date +%T)"
+  python -m benchmarks.train --task pick_place --data "$DATA" --config small --seed 0 \
+    --no-progress --checkpoint-every "$CKPT_EVERY" --batch-size "$BATCH" --learning-rate 1e-3 \
+    --steps "$STEPS" --out "$work/run_dp3" --observation pointcloud --camera scene \
+    --points 512 --export "$work/dp3"
+  tar -czf "$out/dp3.tar.gz" -C "$work" dp3
+  cp "$work/run_dp3/log.jsonl" "$out/dp3_log.jsonl"
+elif [ "$part" = eval ]; then
+  echo "== throughput $(date +%T)"
+  python -m benchmarks.perf.vision_throughput --task pick_place \
+    --state-checkpoint "$STATE_POLICY" --vision-checkpoint "$DP3_POLICY" \
+    --batch "$TP_BATCH" --out "$out/vision_throughput.json"
+  echo "== case 1 with point clouds $(date +%T)"
+  python -m benchmarks.sweep --task pick_place --robot franka --object block --platform-h 0.09 \
+    --grippers "$GRIPPERS" --methods dp,dp_ap,dp3,dp3_ap,oracle \
+    --dp3-checkpoint "$DP3_POLICY" --episodes "$SWEEP_EPISODES" --out "$out/case1_vision.csv"
+else
+  echo "unknown part $part: train or eval" >&2
+  exit 2
+fi
+echo "== done $(date +%T)"

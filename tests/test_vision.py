@@ -139,13 +139,14 @@ def test_training_and_rollout_render_alike(push_data):
     assert clouds.shape == (data.obs.shape[0], 24, 3) and ok.any(axis=1).all()
     env = vision.dataset_scene(data.meta)
     d = jax.tree_util.tree_map(lambda x: x[0], env.init_data)
-    frames, frames_ok = vision.frames_from_qpos(
-        TINY_VISION, env.model_at(0), d, jnp.asarray(data.qpos[:2]), jax.random.PRNGKey(0)
-    )
-    # Two programs (a jitted batch, an eager vmap) may round differently: a point is a ray
-    # distance (<= far) through a chain of some 16 rounded operations (camera pose, the
-    # geom-frame transforms, the hit and the back-projection), each off by <= u of it.
-    tol = 16 * F32_ROUNDOFF * TINY_VISION.camera.far
+    render = jax.jit(lambda q, k: vision.frames_from_qpos(TINY_VISION, env.model_at(0), d, q, k))
+    frames, frames_ok = render(jnp.asarray(data.qpos[:2]), jax.random.PRNGKey(0))
+    # Two programs (each a jitted batch) may round differently. A point is a ray distance
+    # (<= far) times a direction, through the kinematics of up to a dozen bodies (some ten
+    # rounded operations each) and the ray's own chain (camera pose, geom frame, hit,
+    # back-projection): 128 operations, each off by <= u of the distance, bound it. A frame
+    # of another step is millimetres away.
+    tol = 128 * F32_ROUNDOFF * TINY_VISION.camera.far
     np.testing.assert_allclose(np.asarray(frames), clouds[:2], atol=tol)
     np.testing.assert_array_equal(np.asarray(frames_ok), ok[:2])
     # Inside the crop box, every point kept.

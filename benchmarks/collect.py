@@ -101,7 +101,7 @@ def validate(args: argparse.Namespace):
     check_range("--episodes", args.episodes, 1, MAX_EPISODES, integer=True)
     check_range("--seed", args.seed, 0, MAX_SEED, integer=True)
     if args.batch_size is not None:
-        check_range("--batch-size", args.batch_size, 1, None, integer=True)
+        check_range("--batch-size", args.batch_size, 1, MAX_EPISODES, integer=True)
     config = make_config(args.task, **_parse_options(args.option))
     check_range("--tail", args.tail, 0, config.max_steps, integer=True)
     _writable_target(Path(args.out))

@@ -164,6 +164,16 @@ def _entry(r: dict | None, n_format: str = " (n={})") -> str:
     return f"{rate:.0f} [{low:.0f}, {high:.0f}]" + n_format.format(r["episodes"])
 
 
+def _cm_labels(lengths: Sequence[float], decimals: int) -> list[str]:
+    """Lengths (m) in cm with ``decimals`` decimals, or more where a fine grid needs them to
+    tell its values apart (0.1 mm at most: the CSV's precision)."""
+    for places in range(decimals, 3):
+        labels = [f"{v * 100:.{places}f}" for v in lengths]
+        if len(set(labels)) == len(labels):
+            break
+    return labels
+
+
 def _grid_tables(group: Sequence[dict], methods: list[str]) -> list[str]:
     """Per method a matrix: max_opening rows (widest first) x tcp_offset columns."""
     ds = sorted({float(r["tcp_offset"]) for r in group})
@@ -172,11 +182,11 @@ def _grid_tables(group: Sequence[dict], methods: list[str]) -> list[str]:
     out = []
     for m in methods:
         out.append(f"#### {m}: rows max_opening (cm), columns tcp_offset d (cm)\n")
-        out.append("| w \\ d | " + " | ".join(f"{d * 100:.0f}" for d in ds) + " |")
+        out.append("| w \\ d | " + " | ".join(_cm_labels(ds, 0)) + " |")
         out.append("|---|" + "---|" * len(ds))
-        for w in ws:
+        for w, label in zip(ws, _cm_labels(ws, 1), strict=True):
             entries = [_entry(cells.get((m, d, w)), " n={}") for d in ds]
-            out.append(f"| {w * 100:.1f} | " + " | ".join(entries) + " |")
+            out.append(f"| {label} | " + " | ".join(entries) + " |")
         out.append("")
     return out
 
@@ -268,8 +278,8 @@ def plot(rows: Sequence[dict], path: str | os.PathLike) -> None:
                     i, j = ws.index(float(r["max_opening"])), ds.index(float(r["tcp_offset"]))
                     img[i, j] = 100 * float(r["success_rate"])
             shown = ax.imshow(img, origin="lower", aspect="auto", vmin=0, vmax=100, cmap="viridis")
-            ax.set_xticks(range(len(ds)), [f"{d * 100:.0f}" for d in ds], fontsize=7)
-            ax.set_yticks(range(len(ws)), [f"{w * 100:.1f}" for w in ws], fontsize=7)
+            ax.set_xticks(range(len(ds)), _cm_labels(ds, 0), fontsize=7)
+            ax.set_yticks(range(len(ws)), _cm_labels(ws, 1), fontsize=7)
             ax.set_xlabel("tcp offset d (cm)")
             ax.set_title(m)
         axes[0][0].set_ylabel("max opening (cm)")

@@ -21,7 +21,10 @@ After every batch the CSV (schema: `benchmarks.report`), the Markdown table and 
 rewritten atomically, and the task config beside them (``.json``: start pose, episode length
 and the rest). Rerunning with the same ``--out`` skips the finished cells; a cell of the same
 key with other settings (episodes, seed, policy, task config) is an error. Everything is checked
-before anything is compiled or written: bad input prints one line and exits with code 2.
+before anything is compiled or written: bad input prints one line and exits with code 2. The
+arguments that need no JAX backend (all but the policies' checkpoints, whose reader starts one,
+and the device count) are checked before a multi-host run joins its coordinator; the policies'
+weights are read and checked in full (`dpadapt_jax.checkpoint.load_policy`) and kept for the run.
 """
 
 from __future__ import annotations
@@ -69,6 +72,9 @@ CONFIGS = {  # --config presets; explicit arguments override them
 DEFAULT_BATCH = {"cpu": 64, "gpu": 4096}
 MAX_GRID_GRIPPERS = 10_000  # the heatmap has 40; each gripper is a C-compiled model
 PROGRAMS = ("one", "per-kind")
+MAX_BATCH = 1_000_000
+MAX_PROCESSES = 65_536  # multi-host: processes of one run
+GRID_LENGTHS = ("tcp_offset", "max_opening")  # grid fields the CSV keys hold (report.length)
 
 
 OPTION_FIELDS = ("platform_h", "start_pose", "pad_contact", "max_steps")  # None: task default
@@ -111,6 +117,8 @@ class Spec:
     out: Path
     devices: int = 1
     programs: str = "one"  # one compiled program for every method, or one per kind
+    # (policy, (config, params, normalizer)) as validation read them (the runner reuses them)
+    loaded: tuple = dataclasses.field(default=(), compare=False, repr=False)
 
     def options(self) -> dict:
         """Task config overrides."""
@@ -203,6 +211,7 @@ def parse_grid(text: str) -> list[dict[str, float]]:
     from envs.grippers import GRID_FIELDS
 
     axes: dict[str, list[float]] = {}
+    texts: dict[str, str] = {}  # each field's values as given
     for part in text.split(","):
         name, sep, values = part.partition("=")
         name = name.strip()
@@ -230,13 +239,36 @@ def parse_grid(text: str) -> list[dict[str, float]]:
                 f"--grid {name}={values!r}: expected a number or start:stop:count "
                 "(count an integer in [1, 1000])"
             ) from None
+        texts[name] = values
     count = math.prod(len(values) for values in axes.values())
     if count > MAX_GRID_GRIPPERS:
         raise ValueError(
             f"--grid gives {count} grippers: allowed at most {MAX_GRID_GRIPPERS} (each is a "
             "model compiled by C MuJoCo and a column of the batched model)"
         )
+    for name, values in axes.items():
+        _check_distinct(name, texts[name], values)
     return [dict(zip(axes, combo, strict=True)) for combo in itertools.product(*axes.values())]
+
+
+def _check_distinct(name: str, text: str, values: list[float]) -> None:
+    """ValueError naming two points of a grid axis that would be one gripper: equal once
+    rounded to 6 decimals, or (lengths) equal at the CSV's 4 decimals (`report.length`)."""
+    seen: dict[str, float] = {}
+    for value in values:
+        key = report.length(value) if name in GRID_LENGTHS else repr(value)
+        if key in seen:
+            if seen[key] == value:
+                raise ValueError(
+                    f"--grid {name}={text!r} gives {value!r} twice (grid values are rounded to "
+                    "6 decimals): use fewer points or a wider range"
+                )
+            raise ValueError(
+                f"--grid {name}={text!r}: the points {seen[key]!r} and {value!r} are both {key} "
+                "in the CSV (lengths to 0.1 mm), so they would be one gripper: use fewer points "
+                "or a wider range"
+            )
+        seen[key] = value
 
 
 def _split(text: str) -> list[str]:
@@ -252,7 +284,9 @@ def _check_writable(path: Path) -> None:
         check_output_file("--out", p)
 
 
-def _check_policy(path: Path, task: str, policy: str, obs_dim: int) -> None:
+def _check_policy(path: Path, task: str, policy: str, obs_dim: int) -> tuple:
+    """ValueError naming the policy's flag unless ``path`` is a usable policy of ``task``;
+    returns `dpadapt_jax.checkpoint.load_policy`'s (config, params, normalizer)."""
     from dpadapt_jax import checkpoint
     from dpadapt_jax import methods as me
 
@@ -279,14 +313,57 @@ def _check_policy(path: Path, task: str, policy: str, obs_dim: int) -> None:
         what = "a point-cloud policy" if sees else "a state policy"
         rows = ", ".join(me.methods_of(policy))
         raise ValueError(f"{flag} {str(path)!r} is {what}: the methods {rows} need the other")
+    try:  # every array, checked against the config's shapes (compiles nothing)
+        return checkpoint.load_policy(path)
+    except ValueError as err:
+        raise ValueError(f"{flag} {str(path)!r}: {err}") from None
+
+
+def check_multihost(args: argparse.Namespace) -> None:
+    """ValueError unless --coordinator HOST:PORT, --num-processes and --process-id are all
+    given (and valid) or none is."""
+    from envs.checks import check_range
+
+    flags = {"--coordinator": args.coordinator, "--num-processes": args.num_processes}
+    flags["--process-id"] = args.process_id
+    given = [flag for flag, value in flags.items() if value is not None]
+    if not given:
+        return
+    if len(given) < len(flags):
+        missing = ", ".join(flag for flag in flags if flag not in given)
+        raise ValueError(
+            f"multi-host runs take --coordinator, --num-processes and --process-id together: "
+            f"{', '.join(given)} given without {missing}"
+        )
+    host, sep, port = args.coordinator.rpartition(":")
+    if not (sep and host.strip() and port.isascii() and port.isdigit()):
+        raise ValueError(
+            f"--coordinator {args.coordinator!r}: expected HOST:PORT, e.g. 10.0.0.1:8476"
+        )
+    check_range("--coordinator port", int(port), 1, 65535, integer=True)
+    check_range("--num-processes", args.num_processes, 1, MAX_PROCESSES, integer=True)
+    check_range(
+        "--process-id", args.process_id, 0, args.num_processes - 1, integer=True,
+        rule="below --num-processes",
+    )  # fmt: skip
 
 
 def build_spec(args: argparse.Namespace) -> Spec:
     """Validate the arguments (no compiling, nothing written); ValueError on bad input."""
+    return complete_spec(args, check_arguments(args))
+
+
+def check_arguments(args: argparse.Namespace) -> dict:
+    """The checks of `build_spec` that need no JAX backend (all but the policies' weights and
+    the device count: `complete_spec`), multi-host flags included; returns what they found.
+
+    Nothing here starts a backend, so a multi-host run checks these before it joins its
+    coordinator (``jax.distributed.initialize`` must come before any backend).
+    """
     from dpadapt_jax import methods as me
     from envs import GRIPPERS, ROBOTS, TASKS, get_gripper
     from envs.checks import check_range
-    from envs.grippers import grid_gripper
+    from envs.grippers import grid_decimals, grid_gripper
     from envs.scene import PAD_CONTACTS, check_pairing
 
     if args.config not in CONFIGS:
@@ -325,20 +402,28 @@ def build_spec(args: argparse.Namespace) -> Spec:
             f"--pad-contact {v['pad_contact']!r} is unknown; known: {', '.join(PAD_CONTACTS)}"
         )
 
-    grippers = []
+    grippers, given_as = [], {}  # gripper name -> how the arguments gave it
     for name in _split(v["grippers"] or ""):
         if name not in GRIPPERS:
             raise ValueError(
                 f"unknown gripper {name!r} in --grippers; known: {', '.join(GRIPPERS)}"
             )
+        if name in given_as:
+            raise ValueError(f"--grippers names {name} twice")
         grippers.append(get_gripper(name))
-    if v["grid"]:
-        grippers += [grid_gripper(**values) for values in parse_grid(v["grid"])]
+        given_as[name] = f"--grippers {name}"
+    points = parse_grid(v["grid"]) if v["grid"] else []
+    # each field's names as precise as its values need (1-mm grids: 3 decimals, as ever)
+    decimals = {k: grid_decimals([p[k] for p in points]) for k in (points[0] if points else ())}
+    for values in points:
+        g = grid_gripper(decimals=decimals, **values)
+        source = "--grid " + ",".join(f"{k}={x!r}" for k, x in values.items())
+        if g.name in given_as:  # parse_grid refuses equal points; a safety net
+            raise ValueError(f"{given_as[g.name]} and {source} are both gripper {g.name}")
+        grippers.append(g)
+        given_as[g.name] = source
     if not grippers:
         raise ValueError("no grippers: give --grippers and/or --grid")
-    names = [g.name for g in grippers]
-    if len(set(names)) != len(names):
-        raise ValueError(f"--grippers/--grid name a gripper twice: {names}")
     for g in grippers:
         check_pairing(ROBOTS[v["robot"]], g)
 
@@ -349,7 +434,7 @@ def build_spec(args: argparse.Namespace) -> Spec:
         me.get_method(m)  # unknown names list the known ones
     if len(set(methods)) != len(methods):
         raise ValueError(f"--methods names a method twice: {methods}")
-    for name, low, high in (("episodes", 1, MAX_EPISODES), ("batch", 1, 1_000_000)):
+    for name, low, high in (("episodes", 1, MAX_EPISODES), ("batch", 1, MAX_BATCH)):
         if v[name] is not None:
             check_range(f"--{name}", v[name], low, high, integer=True)
     if args.programs not in PROGRAMS:
@@ -369,20 +454,51 @@ def build_spec(args: argparse.Namespace) -> Spec:
     for policy in dict.fromkeys(me.get_method(m).policy for m in methods):
         if policy == "oracle":
             continue
-        given = getattr(args, me.POLICIES[policy].flag.lstrip("-").replace("-", "_"))
-        path = Path(given or POLICY_ROOT / v["task"] / policy)
-        _check_policy(path, v["task"], policy, obs_dim)
+        flag = me.POLICIES[policy].flag
+        path = Path(
+            getattr(args, flag.lstrip("-").replace("-", "_")) or POLICY_ROOT / v["task"] / policy
+        )
+        if not path.exists():
+            raise ValueError(f"{flag} {str(path)!r} does not exist")
         checkpoints.append((policy, path))
     out = Path(args.out)
     _check_writable(out)
+    if args.devices is not None:  # the upper bound needs the backend: complete_spec
+        check_range("--devices", args.devices, 1, None, integer=True)
+    check_multihost(args)
+    return {
+        "values": v,
+        "object": obj,
+        "grippers": tuple(grippers),
+        "methods": tuple(methods),
+        "obs_dim": obs_dim,
+        "checkpoints": tuple(checkpoints),
+        "out": out,
+    }
+
+
+def complete_spec(args: argparse.Namespace, found: dict) -> Spec:
+    """The rest of `build_spec` after `check_arguments` (and a multi-host run's
+    ``jax.distributed.initialize``): every policy's meta and weights, the devices, an existing
+    output. ValueError on bad input; compiles nothing and writes nothing."""
     import jax
 
+    from envs.checks import check_range
+
+    v = found["values"]
     available = jax.device_count()
     devices = available if args.devices is None else args.devices
     check_range("--devices", devices, 1, available, integer=True)
+    loaded = tuple(
+        (policy, _check_policy(path, v["task"], policy, found["obs_dim"]))
+        for policy, path in found["checkpoints"]
+    )
     batch = v["batch"]
     if batch is None:
         batch = DEFAULT_BATCH["cpu" if jax.default_backend() == "cpu" else "gpu"]
+    obj, grippers, methods, checkpoints, out = (
+        found[k] for k in ("object", "grippers", "methods", "checkpoints", "out")
+    )
     spec = Spec(
         task=v["task"],
         robot=v["robot"],
@@ -400,6 +516,7 @@ def build_spec(args: argparse.Namespace) -> Spec:
         out=out,
         devices=devices,
         programs=args.programs,
+        loaded=loaded,
     )
     _check_existing(spec)
     return spec
@@ -517,9 +634,10 @@ class _Runner:
         self.spec = spec
         self.mesh = sharding.batch_mesh(spec.devices) if spec.devices > 1 else None
         self.env = envs.load(spec.task, spec.robot, list(spec.grippers), **spec.options())
+        read = dict(spec.loaded)  # what validation read, else read now
         loaded = {}  # policy -> (config, params, normalizer)
         for policy, path in spec.checkpoints:
-            config, params, normalizer = checkpoint.load_policy(path)
+            config, params, normalizer = read.get(policy) or checkpoint.load_policy(path)
             loaded[policy] = (config, sharding.replicate(params, self.mesh), normalizer)
         with_oracle = "oracle" in {self.kind(m) for m in spec.methods}
         configs = [config for config, _, _ in loaded.values()]
@@ -747,14 +865,11 @@ def run_sweep(spec: Spec, log=print) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
+        found = check_arguments(args)  # before a multi-host run waits for its coordinator
         from dpadapt_jax import sharding
-        from envs.checks import check_range
-
-        if args.num_processes is not None:
-            check_range("--num-processes", args.num_processes, 1, None, integer=True)
 
         sharding.initialize(args.coordinator, args.num_processes, args.process_id)
-        spec = build_spec(args)
+        spec = complete_spec(args, found)
     except ValueError as err:
         fail(f"benchmarks.sweep: error: {err}")
     log = (lambda *a, **k: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))

@@ -5,8 +5,10 @@
         [--export POLICY_DIR] [--observation state|pointcloud] [--camera scene|hand] \
         [--camera-size WxH] [--points N] [--sampler fps|random]
 
-Everything (arguments, dataset, configs, an existing run in --out) is checked before anything
-is compiled or written; a problem prints one line to stderr and exits with code 2.
+Everything (arguments, dataset, configs, an existing run in --out, where --out and --export
+can be written) is checked before anything is compiled or written; a problem prints one line
+to stderr and exits with code 2. ``--out`` is a directory or can be created as one; ``--export``
+must not exist and can be created.
 ``--steps`` sets the schedule length ``total_steps`` (warm-up capped at steps - 1).
 ``--export`` then writes the EMA weights, normalizer and configs alone (what
 ``python -m benchmarks.sweep --checkpoint`` reads; about a third of a full checkpoint).
@@ -25,7 +27,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from benchmarks.common import OneLineParser
+from benchmarks.common import MAX_SEED, OneLineParser, can_write_dir, nearest_existing
 from benchmarks.common import fail as _fail
 from dpadapt_jax import config as cfg
 from dpadapt_jax.data import load_dataset
@@ -57,6 +59,34 @@ def _parser() -> argparse.ArgumentParser:
 
 
 OBSERVATIONS = ("state", "pointcloud")
+MAX_STEPS = 2**31 - 1  # the step counter is int32
+MAX_BATCH_SIZE = 1 << 20
+
+
+def _check_out(out: Path) -> None:
+    """ValueError unless --out is a writable directory or can be created as one."""
+    if out.exists():
+        if not out.is_dir():
+            raise ValueError(f"--out {str(out)!r} exists and is not a directory")
+        if not can_write_dir(out):
+            raise ValueError(f"--out {str(out)!r} is not writable")
+        return
+    parent = nearest_existing(out.parent)
+    if not parent.is_dir() or not can_write_dir(parent):
+        raise ValueError(f"--out {str(out)!r} cannot be created: {str(parent)!r} is not writable")
+
+
+def _check_export(export: Path, out: Path) -> None:
+    """ValueError unless --export does not exist, is not --out and can be created."""
+    if export.exists():
+        raise ValueError(f"--export {str(export)!r} already exists")
+    if export.absolute() == out.absolute():
+        raise ValueError(f"--export {str(export)!r} is --out: give the policy its own directory")
+    parent = nearest_existing(export.parent)
+    if not parent.is_dir() or not can_write_dir(parent):
+        raise ValueError(
+            f"--export {str(export)!r} cannot be created: {str(parent)!r} is not writable"
+        )
 
 
 def _vision(args: argparse.Namespace, dataset):
@@ -98,16 +128,20 @@ def _configs(args: argparse.Namespace, obs_dim: int, action_dim: int, vision=Non
     policy_config = cfg.policy_config(
         args.config, obs_dim=obs_dim, action_dim=action_dim, kind=args.policy, vision=vision
     )
+    check_range("--seed", args.seed, 0, MAX_SEED, integer=True)
     overrides = {"seed": args.seed}
-    for flag, field in (
-        ("batch_size", "batch_size"),
-        ("learning_rate", "learning_rate"),
-        ("checkpoint_every", "checkpoint_every"),
+    for field, low, high, integer in (  # each flag sets the TrainConfig field of its name
+        ("batch_size", 1, MAX_BATCH_SIZE, True),
+        ("learning_rate", 0.0, 1.0, False),
+        ("checkpoint_every", 1, MAX_STEPS, True),
     ):
-        if getattr(args, flag) is not None:
-            overrides[field] = getattr(args, flag)
+        value = getattr(args, field)
+        if value is not None:
+            flag = "--" + field.replace("_", "-")
+            check_range(flag, value, low, high, integer=integer, low_open=not integer)
+            overrides[field] = value
     if args.steps is not None:
-        check_range("--steps", args.steps, 1, None, integer=True)
+        check_range("--steps", args.steps, 1, MAX_STEPS, integer=True)
         warmup = cfg.train_config(args.config).warmup_steps
         overrides.update(total_steps=args.steps, warmup_steps=min(warmup, args.steps - 1))
     return policy_config, cfg.train_config(args.config, **overrides)
@@ -129,8 +163,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--task {args.task!r} but the dataset is of {dataset.meta['task']!r}")
         vision = _vision(args, dataset)
         policy_config, train_config = _configs(args, dataset.obs_dim, dataset.action_dim, vision)
-        if args.export is not None and Path(args.export).exists():
-            raise ValueError(f"--export {args.export!r} already exists")
+        _check_out(Path(args.out))
+        if args.export is not None:
+            _check_export(Path(args.export), Path(args.out))
+        import jax  # the device count starts the backend; it compiles nothing
+
+        check_range("--devices", args.devices, 1, jax.device_count(), integer=True)
     except ValueError as err:
         _fail(f"benchmarks.train: error: {err}")
 
@@ -145,8 +183,8 @@ def main(argv: list[str] | None = None) -> int:
             progress=not args.no_progress,
             devices=args.devices,
         )
-    except ValueError as err:  # an existing run in --out that does not match
-        _fail(f"benchmarks.train: error: {err}")
+    except ValueError as err:  # an existing run in --out that does not match or is damaged
+        _fail(f"benchmarks.train: error: --out {args.out!r}: {err}")
     log = read_log(args.out)
     loss = f"{log[-1]['loss']:.4g}" if log else "n/a"
     print(f"trained {policy_config.kind} to step {int(state.step)}, loss {loss}, in {args.out}")

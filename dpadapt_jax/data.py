@@ -187,6 +187,8 @@ def _sha256(path: Path) -> str:
 def load_dataset(directory: str | os.PathLike) -> Dataset:
     """Read and validate a dataset; any problem is a ``ValueError`` that names it."""
     directory = Path(directory)
+    if directory.exists() and not directory.is_dir():
+        raise ValueError(f"dataset directory {str(directory)!r} is a file, not a directory")
     if not directory.is_dir():
         raise ValueError(f"dataset directory {str(directory)!r} does not exist")
     data_path, meta_path = directory / DATA_FILE, directory / META_FILE

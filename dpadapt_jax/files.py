@@ -29,8 +29,10 @@ def _create_beside(path: Path) -> tuple[int, Path]:
 def write_atomic(path: str | os.PathLike, data: str | bytes) -> None:
     """Write ``data`` (str as UTF-8) to ``path`` through a temporary file and a rename.
 
-    The folder is created if missing. The temporary file is flushed to disk before the rename
-    and removed on any error, leaving a previous ``path`` as it was.
+    The folder is created if missing. The temporary file is written with ``os.write`` (no
+    buffer in between: an error such as a full disk, ENOSPC, is raised by the write that
+    meets it), flushed to disk before the rename and removed on any error, leaving a previous
+    ``path`` as it was.
     """
     if isinstance(data, str):
         data = data.encode()
@@ -40,10 +42,13 @@ def write_atomic(path: str | os.PathLike, data: str | bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = _create_beside(path)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+        try:
+            view = memoryview(data).cast("B")
+            while view:  # os.write may write less than asked; a full disk raises ENOSPC
+                view = view[os.write(fd, view) :]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

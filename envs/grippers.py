@@ -164,14 +164,31 @@ GRID_FIELDS = {  # sweepable fields and their short codes in grid gripper names
 }
 
 
-def grid_gripper(base: str | GripperSpec = BASE_GRIPPER, **values: float) -> GripperSpec:
+NAME_DECIMALS = 3  # grid gripper names: d0.150_w0.100, the names of every 1-mm grid so far
+
+
+def grid_decimals(values) -> int:
+    """The fewest decimals, at least `NAME_DECIMALS`, at which the distinct ``values`` of one
+    grid field are written distinct (0.10:0.11:20 needs 4: 0.1000, 0.1005, ...)."""
+    distinct = {float(v) for v in values}
+    for decimals in range(NAME_DECIMALS, 18):
+        if len({f"{v:.{decimals}f}" for v in distinct}) == len(distinct):
+            return decimals
+    raise ValueError(f"grid values {sorted(distinct)} cannot be told apart in a name")
+
+
+def grid_gripper(
+    base: str | GripperSpec = BASE_GRIPPER, decimals: dict[str, int] | None = None, **values: float
+) -> GripperSpec:
     """A gripper of a sweep grid: ``base`` with some of `GRID_FIELDS` changed.
 
     The coupled lengths follow the catalogue's own variation (G1-G4 are new fingers on G0's
     hand): a new ``tcp_offset`` keeps the base palm and changes the finger length, down to
     `MIN_GRID_FINGER`; below that the palm shortens instead (down to `MIN_PALM_HEIGHT`). A
     new ``max_opening`` widens the finger travel to at least half the opening. The name is
-    built from the values, e.g. ``d0.150_w0.100``. Out-of-range values raise ValueError.
+    built from the values, e.g. ``d0.150_w0.100``, each written with ``decimals[field]``
+    decimals (default `NAME_DECIMALS`; a sweep gives each field its `grid_decimals`, so that
+    the points of a fine grid get names of their own). Out-of-range values raise ValueError.
     """
     base = get_gripper(base)
     unknown = sorted(set(values) - set(GRID_FIELDS))
@@ -184,5 +201,10 @@ def grid_gripper(base: str | GripperSpec = BASE_GRIPPER, **values: float) -> Gri
         changes["finger_length"] = round(max(length, MIN_GRID_FINGER), 6)
     if "max_opening" in changes:
         changes["finger_travel"] = max(base.finger_travel, changes["max_opening"] / 2)
-    name = "_".join(f"{GRID_FIELDS[k]}{float(values[k]):.3f}" for k in GRID_FIELDS if k in values)
+    decimals = decimals or {}
+    name = "_".join(
+        f"{GRID_FIELDS[k]}{float(values[k]):.{decimals.get(k, NAME_DECIMALS)}f}"
+        for k in GRID_FIELDS
+        if k in values
+    )
     return base.replace(name=name or base.name, **changes)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from envs import GRIPPERS, ROBOTS, GripperSpec, get_gripper, make_model, scene_ids
-from envs.grippers import MIN_GRID_FINGER, MIN_PALM_HEIGHT, grid_gripper
+from envs.grippers import MIN_GRID_FINGER, MIN_PALM_HEIGHT, grid_decimals, grid_gripper
 
 TCP_TOL = 1e-3  # m, the bound (the construction is exact up to float rounding)
 
@@ -164,3 +164,11 @@ def test_grid_grippers_follow_the_catalogue_and_validate():
         grid_gripper(colour=1.0)
     with pytest.raises(ValueError, match="max_opening=0.3 is out of range"):
         grid_gripper(max_opening=0.3)
+
+
+def test_grid_names_take_the_decimals_their_values_need():
+    assert grid_decimals(np.linspace(0.06, 0.24, 10)) == 3  # the shipped heatmap's names
+    assert grid_decimals(np.linspace(0.10, 0.11, 20).round(6)) == 4
+    assert grid_decimals([0.1, 0.10004]) == 5 and grid_decimals([40.0, 40.0]) == 3
+    g = grid_gripper(tcp_offset=0.1005, max_opening=0.08, decimals={"tcp_offset": 4})
+    assert g.name == "d0.1005_w0.080"

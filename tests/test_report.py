@@ -54,6 +54,11 @@ def test_grid_gets_one_matrix_per_method_widest_opening_first():
     assert lines[head + 3].startswith("| 6.0 | 0 [0, 28] n=10 | 20 [6, 51] n=10 |")
 
 
+def test_a_fine_grid_gets_headers_that_tell_its_columns_apart():
+    rows = [row("dp", f"d{d:.4f}_w0.080", d, 0.08, 5) for d in (0.1, 0.1005, 0.1011)]
+    assert "| w \\ d | 10.00 | 10.05 | 10.11 |" in report.markdown(rows)
+
+
 @pytest.mark.parametrize("grid", [False, True])
 def test_plot_writes_a_png(grid, tmp_path):
     if grid:

@@ -242,3 +242,40 @@ def test_every_reproduction_command_is_valid_input(tmp_path):
         spec = build_spec(_parser().parse_args(sweep[1:]))  # validates, compiles nothing
         assert spec.episodes == 100 and len(spec.methods) >= 4
     assert not list(tmp_path.iterdir())
+
+
+def test_a_fine_grid_names_every_point_and_refuses_points_that_would_merge(tmp_path):
+    from benchmarks.sweep import _parser, build_spec
+
+    argv = ["--grid", "tcp_offset=0.10:0.11:20", "--methods", "oracle"]
+    spec = build_spec(_parser().parse_args([*argv, "--out", str(tmp_path / "fine.csv")]))
+    names = [g.name for g in spec.grippers]
+    assert len(set(names)) == 20, names
+    assert names[:3] == ["d0.1000", "d0.1005", "d0.1011"] and names[-1] == "d0.1100"
+    assert len({report.length(g.tcp_offset) for g in spec.grippers}) == 20  # 20 CSV keys
+    # Points that stay equal after rounding, or that the CSV's 0.1 mm would merge: named.
+    with pytest.raises(ValueError, match=r"gives 0\.1 twice \(grid values are rounded to 6"):
+        parse_grid("tcp_offset=0.1:0.1000001:3")
+    with pytest.raises(ValueError, match=r"the points 0\.1 and 0\.10004 are both 0\.1000 in the"):
+        parse_grid("tcp_offset=0.1:0.10004:2,max_opening=0.08")
+    with pytest.raises(ValueError, match="--grippers names G1 twice"):
+        build_spec(
+            _parser().parse_args(["--grippers", "G0,G1,G1", "--out", str(tmp_path / "x.csv")])
+        )
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_shipped_heatmap_keeps_its_gripper_names_and_resumes(tmp_path):
+    import shutil
+
+    from benchmarks import reproduce
+    from benchmarks.sweep import _parser, build_spec, cell_key, cells_of
+
+    shipped = REPO / "results" / "sweeps" / "heatmap.csv"
+    for path in (shipped, sweep.settings_path(shipped)):
+        shutil.copy(path, tmp_path / path.name)
+    argv = reproduce.commands("heatmap", 100, 0, tmp_path)[0][1:]
+    spec = build_spec(_parser().parse_args(argv))  # resumes: the settings and cells agree
+    rows = report.read_rows(tmp_path / "heatmap.csv")
+    assert len(rows) == len(spec.grippers) * len(spec.methods) == 160
+    assert {report.row_key(r) for r in rows} == {cell_key(spec, c) for c in cells_of(spec)}

@@ -37,6 +37,17 @@ BAD_INPUT = {
     "bad argument": (["--data", "{data}", "--steps", "many"], "invalid int value"),
     "missing argument": (["--task", "two_mode_lines"], "required"),
     "existing export": (["--data", "{data}", "--export", "{data}"], "already exists"),
+    # Where the run and the export go is checked before the training state is built.
+    "out is a file": (["--data", "{data}", "--out", "{data}/meta.json"], "is not a directory"),
+    "out under /proc": (["--data", "{data}", "--out", "/proc/run"], "'/proc' is not writable"),
+    "export under a file": (
+        ["--data", "{data}", "--export", "{data}/meta.json/policy"],
+        "--export",
+    ),
+    "export is out": (
+        ["--data", "{data}", "--out", "{nowhere}", "--export", "{nowhere}"],
+        "is --out",
+    ),
 }
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import sys
 
-from benchmarks.common import OneLineParser, check_output_file, fail
+from benchmarks.common import OneLineParser, check_output_file, check_scene, fail
 
 
 def _parser() -> OneLineParser:
@@ -34,6 +34,33 @@ def _parser() -> OneLineParser:
     return p
 
 
+def _check_policy(flag: str, path, task: str, vision: bool) -> tuple:
+    """ValueError naming ``flag`` unless ``path`` is a diffusion policy of ``task`` that sees
+    point clouds (``vision``) or states; returns its (config, params, normalizer), every
+    array read and checked (`dpadapt_jax.checkpoint.load_policy`: no compile)."""
+    from dpadapt_jax import checkpoint
+
+    if not path.exists():
+        raise ValueError(f"{flag} {str(path)!r} does not exist")
+    try:
+        meta = checkpoint.read_meta(path)
+    except Exception as err:  # orbax raises several types for a non-checkpoint
+        raise ValueError(f"{flag} {str(path)!r} is not a policy checkpoint ({err})") from None
+    trained = (meta.get("dataset") or {}).get("task")
+    if trained != task:
+        raise ValueError(f"{flag} {str(path)!r} was trained on task {trained!r}, not {task!r}")
+    if meta["policy_config"].get("kind") != "diffusion":
+        raise ValueError(f"{flag} {str(path)!r} is not a diffusion policy")
+    if (meta["policy_config"].get("vision") is not None) != vision:
+        raise ValueError(
+            f"{flag} {str(path)!r} is not a {'point-cloud' if vision else 'state'} policy"
+        )
+    try:
+        return checkpoint.load_policy(path)
+    except ValueError as err:
+        raise ValueError(f"{flag} {str(path)!r}: {err}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from pathlib import Path
@@ -41,23 +68,18 @@ def main(argv: list[str] | None = None) -> int:
     from envs.checks import check_range
 
     try:
+        check_scene(args.task, args.robot, "G0")
         check_range("--batch", args.batch, 1, 1 << 20, integer=True)
         check_range("--chunks", args.chunks, 1, 100, integer=True)
         check_range("--repeats", args.repeats, 1, 100, integer=True)
         check_output_file("--out", Path(args.out))
-        from dpadapt_jax import checkpoint
-
-        for flag, path, vision in (
-            ("--state-checkpoint", args.state_checkpoint, False),
-            ("--vision-checkpoint", args.vision_checkpoint, True),
-        ):
-            if not Path(path).exists():
-                raise ValueError(f"{flag} {path!r} does not exist")
-            sees = checkpoint.read_meta(path)["policy_config"].get("vision") is not None
-            if sees != vision:
-                raise ValueError(
-                    f"{flag} {path!r} is not a {'point-cloud' if vision else 'state'} policy"
-                )
+        loaded = {
+            flag: _check_policy(flag, Path(path), args.task, vision)
+            for flag, path, vision in (
+                ("--state-checkpoint", args.state_checkpoint, False),
+                ("--vision-checkpoint", args.vision_checkpoint, True),
+            )
+        }
     except ValueError as err:
         fail(f"benchmarks.perf.vision_throughput: error: {err}")
 
@@ -85,11 +107,11 @@ def main(argv: list[str] | None = None) -> int:
     keys = jax.random.split(jax.random.PRNGKey(0), args.batch)
     configs = jnp.zeros((args.batch,), jnp.int32)
     vision_config = None
-    for name, path, method in (
-        ("state", args.state_checkpoint, "dp_ap"),
-        ("vision", args.vision_checkpoint, "dp3_ap"),
+    for name, flag, path, method in (
+        ("state", "--state-checkpoint", args.state_checkpoint, "dp_ap"),
+        ("vision", "--vision-checkpoint", args.vision_checkpoint, "dp3_ap"),
     ):
-        config, params, normalizer = checkpoint.load_policy(path)
+        config, params, normalizer = loaded[flag]
         vision_config = config.vision or vision_config
         run = ro.make_rollout(env, [(config, normalizer)], n_chunks=args.chunks, record=())
         switches = me.mixed_batch([method] * args.batch, config.num_inference_steps)

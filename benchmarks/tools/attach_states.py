@@ -11,14 +11,17 @@ tail, whether failures were kept) and requires the rerun's observations, actions
 ends to equal the stored ones exactly; only then does it write ``states.npz`` and its
 sha256 into ``meta.json`` (`dpadapt_jax.data.attach_states`). ``dataset.npz`` is not
 rewritten, so its fingerprint, which trained policies record, stays the same. A rerun that
-differs changes nothing and exits with code 1, naming the first array that differs.
+differs changes nothing and exits with code 1, naming the first array that differs. Bad input
+(no dataset, a ``meta.json`` that does not record its collection, a folder that cannot be
+written) prints one line and exits with code 2 before anything is compiled or written.
 """
 
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
-from benchmarks.common import OneLineParser, fail
+from benchmarks.common import MAX_EPISODES, MAX_SEED, OneLineParser, can_write_dir, fail
 
 EXIT_DIFFERENT = 1
 
@@ -38,6 +41,15 @@ def _recorded_run(meta: dict) -> dict:
     missing = [k for k in keys if k not in meta]
     if missing:
         raise ValueError(f"meta.json lacks {missing}: it does not record its collection")
+    from envs.checks import check_range
+
+    for key, low, high in (
+        ("seed", 0, MAX_SEED),
+        ("episodes_run", 1, MAX_EPISODES),
+        ("batch_size", 1, MAX_EPISODES),
+        ("tail", 0, None),
+    ):
+        check_range(f"meta.json {key}", meta.get(key, 0), low, high, integer=True)
     return {
         "task": meta["task"],
         "robot": meta["robot"],
@@ -62,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
 
         options = {k: tuple(v) if isinstance(v, list) else v for k, v in run["config"].items()}
         config = make_config(run["task"], **options)
+        if not can_write_dir(Path(args.data)):  # states.npz and meta.json are written there
+            raise ValueError(f"--data {args.data!r} is not writable")
     except ValueError as err:
         fail(f"benchmarks.tools.attach_states: error: {err}")
 

@@ -99,7 +99,7 @@ def validate(args: argparse.Namespace) -> dict:
             raise ValueError(f"--npz {str(npz)!r} must end with .npz")
         check_output_file("--npz", npz)
     policy = Path(args.policy or DEFAULT_POLICY.format(task=args.task))
-    meta = check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup)
+    meta, loaded = check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup)
     return {
         "method": method,
         "object": obj,
@@ -108,6 +108,7 @@ def validate(args: argparse.Namespace) -> dict:
         "npz": npz,
         "policy": policy,
         "meta": meta,
+        "loaded": loaded,
     }
 
 
@@ -124,7 +125,7 @@ def run_cell(args: argparse.Namespace, plan: dict) -> dict:
     from envs.unroll import episode_keys, episode_keys_split
 
     env = envs.load(args.task, robot=args.robot, gripper=[args.gripper], config=plan["config"])
-    policy_config, params, normalizer = checkpoint.load_policy(plan["policy"])
+    policy_config, params, normalizer = plan.get("loaded") or checkpoint.load_policy(plan["policy"])
     run = ro.make_rollout(env, [(policy_config, normalizer)], record=ro.RECORDS)
     n = args.episodes
     rngs = episode_keys(args.seed, 0, n)

@@ -194,7 +194,7 @@ def validate(args: argparse.Namespace) -> dict:
         check_output_file("--video", strip_path(video))
 
     policy = Path(args.policy or DEFAULT_POLICY.format(task=args.task))
-    meta = check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup)
+    meta, loaded = check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup)
     backend = choose_gl_backend() if video is not None else None
     return {
         "methods": methods,
@@ -204,11 +204,15 @@ def validate(args: argparse.Namespace) -> dict:
         "video": video,
         "policy": policy,
         "meta": meta,
+        "loaded": loaded,
         "gl": backend,
     }
 
 
-def check_policy(policy: Path, task: str, has_cup: bool) -> dict:
+def check_policy(policy: Path, task: str, has_cup: bool) -> tuple[dict, tuple]:
+    """ValueError naming --policy unless ``policy`` is an exported diffusion policy of
+    ``task``, its weights included (read in full, compiling nothing); returns its meta and
+    `dpadapt_jax.checkpoint.load_policy`'s (config, params, normalizer)."""
     from envs.tasks.base import OBS_SIZE
 
     if not policy.is_dir():
@@ -216,7 +220,7 @@ def check_policy(policy: Path, task: str, has_cup: bool) -> dict:
             f"--policy {str(policy)!r} does not exist: train and export one with "
             f"python -m benchmarks.train --task {task} ... --export DIR"
         )
-    from dpadapt_jax.checkpoint import read_meta
+    from dpadapt_jax.checkpoint import load_policy, read_meta
 
     try:
         meta = read_meta(policy)
@@ -236,7 +240,10 @@ def check_policy(policy: Path, task: str, has_cup: bool) -> dict:
             f"--policy {str(policy)!r} has obs_dim {meta['policy_config'].get('obs_dim')}, "
             f"task {task} observes {obs_dim}"
         )
-    return meta
+    try:
+        return meta, load_policy(policy)
+    except ValueError as err:
+        raise ValueError(f"--policy {str(policy)!r}: {err}") from None
 
 
 # --- rendering backend ------------------------------------------------------------------------
@@ -312,7 +319,7 @@ def run_episode(args: argparse.Namespace, plan: dict) -> dict:
 
     methods = plan["methods"]
     env = envs.load(args.task, robot=args.robot, gripper=[args.gripper], config=plan["config"])
-    policy_config, params, normalizer = checkpoint.load_policy(plan["policy"])
+    policy_config, params, normalizer = plan.get("loaded") or checkpoint.load_policy(plan["policy"])
     layout = env.obs_layout
     run = ro.make_rollout(env, [(policy_config, normalizer)], record=ro.RECORDS)
     ta = policy_config.n_action_steps

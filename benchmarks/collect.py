@@ -28,9 +28,8 @@ from benchmarks.common import (
     MAX_EPISODES,
     MAX_SEED,
     OneLineParser,
-    can_write_dir,
+    check_output_dir,
     check_scene,
-    nearest_existing,
 )
 from benchmarks.common import fail as _fail
 
@@ -78,20 +77,6 @@ def _parse_options(items: list[str]) -> dict:
     return options
 
 
-def _writable_target(out: Path) -> None:
-    if out.exists():
-        if not out.is_dir():
-            raise ValueError(f"--out {str(out)!r} exists and is not a directory")
-        if any(out.iterdir()):
-            raise ValueError(f"--out {str(out)!r} exists and is not empty")
-        if not can_write_dir(out):
-            raise ValueError(f"--out {str(out)!r} is not writable")
-        return
-    parent = nearest_existing(out.parent)
-    if not parent.is_dir() or not can_write_dir(parent):
-        raise ValueError(f"--out {str(out)!r} cannot be created: {str(parent)!r} is not writable")
-
-
 def validate(args: argparse.Namespace):
     """Checks every argument without compiling anything; returns the task config."""
     from envs.checks import check_range
@@ -104,7 +89,7 @@ def validate(args: argparse.Namespace):
         check_range("--batch-size", args.batch_size, 1, MAX_EPISODES, integer=True)
     config = make_config(args.task, **_parse_options(args.option))
     check_range("--tail", args.tail, 0, config.max_steps, integer=True)
-    _writable_target(Path(args.out))
+    check_output_dir("--out", Path(args.out), empty=True)
     return config
 
 

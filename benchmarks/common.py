@@ -62,6 +62,62 @@ def check_output_file(flag: str, path: Path) -> None:
         raise ValueError(f"{flag} {str(path)!r} cannot be written: {str(parent)!r} is not writable")
 
 
+def check_output_dir(flag: str, path: Path, empty: bool = False) -> None:
+    """ValueError (naming ``flag``) unless ``path`` is a writable directory (an empty one with
+    ``empty``) or can be created as one; creates nothing."""
+    if path.exists():
+        if not path.is_dir():
+            raise ValueError(f"{flag} {str(path)!r} exists and is not a directory")
+        if empty and any(path.iterdir()):
+            raise ValueError(f"{flag} {str(path)!r} exists and is not empty")
+        if not can_write_dir(path):
+            raise ValueError(f"{flag} {str(path)!r} is not writable")
+        return
+    parent = nearest_existing(path.parent)
+    if not parent.is_dir() or not can_write_dir(parent):
+        raise ValueError(f"{flag} {str(path)!r} cannot be created: {str(parent)!r} is not writable")
+
+
+def open_policy(
+    flag: str,
+    path: Path,
+    task: str,
+    *,
+    kind: str = "diffusion",
+    obs_dim: int | None = None,
+    vision: bool | None = None,
+) -> tuple[dict, tuple]:
+    """ValueError naming ``flag`` unless ``path`` is a policy checkpoint of ``task`` and of
+    ``kind`` (with ``obs_dim`` observations, and seeing point clouds or not, where given);
+    returns its meta and `dpadapt_jax.checkpoint.load_policy`'s (config, params, normalizer):
+    every array read and checked, nothing compiled."""
+    from dpadapt_jax import checkpoint
+
+    name = f"{flag} {str(path)!r}"
+    if not path.exists():
+        raise ValueError(f"{name} does not exist")
+    try:
+        meta = checkpoint.read_meta(path)
+    except Exception as err:  # orbax raises several types for a non-checkpoint
+        raise ValueError(f"{name} is not a policy checkpoint ({err})") from None
+    trained = (meta.get("dataset") or {}).get("task")
+    if trained != task:
+        raise ValueError(f"{name} was trained on task {trained!r}, not {task!r}")
+    pc = meta["policy_config"]
+    if pc.get("kind") != kind:
+        raise ValueError(f"{name} is a {pc.get('kind')} policy, expected {kind}")
+    if obs_dim is not None and pc.get("obs_dim") != obs_dim:
+        raise ValueError(f"{name} takes observations of {pc.get('obs_dim')}, {task} has {obs_dim}")
+    sees = pc.get("vision") is not None
+    if vision is not None and sees != vision:
+        what, other = ("point-cloud", "state") if sees else ("state", "point-cloud")
+        raise ValueError(f"{name} is a {what} policy, expected a {other} one")
+    try:
+        return meta, checkpoint.load_policy(path)
+    except ValueError as err:
+        raise ValueError(f"{name}: {err}") from None
+
+
 def check_scene(task: str, robot: str, gripper: str) -> None:
     """ValueError naming --task, --robot or --gripper when it is unknown or they don't pair."""
     from envs import GRIPPERS, ROBOTS

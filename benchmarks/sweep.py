@@ -45,6 +45,7 @@ from benchmarks.common import (
     check_output_file,
     fail,
     git_sha,
+    open_policy,
 )
 from dpadapt_jax.files import write_json
 
@@ -285,38 +286,15 @@ def _check_writable(path: Path) -> None:
 
 
 def _check_policy(path: Path, task: str, policy: str, obs_dim: int) -> tuple:
-    """ValueError naming the policy's flag unless ``path`` is a usable policy of ``task``;
-    returns `dpadapt_jax.checkpoint.load_policy`'s (config, params, normalizer)."""
-    from dpadapt_jax import checkpoint
+    """ValueError naming the policy's flag unless ``path`` is a usable policy of ``task``
+    (`benchmarks.common.open_policy`); returns its (config, params, normalizer)."""
     from dpadapt_jax import methods as me
 
     source = me.POLICIES[policy]
-    kind, flag = source.kind, source.flag
-    if not path.exists():
-        raise ValueError(f"{flag} {str(path)!r} does not exist")
-    try:
-        meta = checkpoint.read_meta(path)
-    except Exception as err:  # orbax raises several types for a non-checkpoint
-        raise ValueError(f"{flag} {str(path)!r} is not a policy checkpoint ({err})") from None
-    trained = meta.get("dataset", {}).get("task")
-    pc = meta["policy_config"]
-    if trained != task:
-        raise ValueError(f"{flag} {str(path)!r} was trained on task {trained!r}, not {task!r}")
-    if pc["kind"] != kind:
-        raise ValueError(f"{flag} {str(path)!r} is a {pc['kind']} policy, expected {kind}")
-    if pc["obs_dim"] != obs_dim:
-        raise ValueError(
-            f"{flag} {str(path)!r} takes observations of {pc['obs_dim']}, {task} has {obs_dim}"
-        )
-    sees = pc.get("vision") is not None
-    if sees != source.vision:
-        what = "a point-cloud policy" if sees else "a state policy"
-        rows = ", ".join(me.methods_of(policy))
-        raise ValueError(f"{flag} {str(path)!r} is {what}: the methods {rows} need the other")
-    try:  # every array, checked against the config's shapes (compiles nothing)
-        return checkpoint.load_policy(path)
-    except ValueError as err:
-        raise ValueError(f"{flag} {str(path)!r}: {err}") from None
+    _, loaded = open_policy(
+        source.flag, path, task, kind=source.kind, obs_dim=obs_dim, vision=source.vision
+    )
+    return loaded
 
 
 def check_multihost(args: argparse.Namespace) -> None:

@@ -27,7 +27,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from benchmarks.common import MAX_SEED, OneLineParser, can_write_dir, nearest_existing
+from benchmarks.common import (
+    MAX_SEED,
+    OneLineParser,
+    can_write_dir,
+    check_output_dir,
+    nearest_existing,
+)
 from benchmarks.common import fail as _fail
 from dpadapt_jax import config as cfg
 from dpadapt_jax.data import load_dataset
@@ -61,19 +67,6 @@ def _parser() -> argparse.ArgumentParser:
 OBSERVATIONS = ("state", "pointcloud")
 MAX_STEPS = 2**31 - 1  # the step counter is int32
 MAX_BATCH_SIZE = 1 << 20
-
-
-def _check_out(out: Path) -> None:
-    """ValueError unless --out is a writable directory or can be created as one."""
-    if out.exists():
-        if not out.is_dir():
-            raise ValueError(f"--out {str(out)!r} exists and is not a directory")
-        if not can_write_dir(out):
-            raise ValueError(f"--out {str(out)!r} is not writable")
-        return
-    parent = nearest_existing(out.parent)
-    if not parent.is_dir() or not can_write_dir(parent):
-        raise ValueError(f"--out {str(out)!r} cannot be created: {str(parent)!r} is not writable")
 
 
 def _check_export(export: Path, out: Path) -> None:
@@ -163,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--task {args.task!r} but the dataset is of {dataset.meta['task']!r}")
         vision = _vision(args, dataset)
         policy_config, train_config = _configs(args, dataset.obs_dim, dataset.action_dim, vision)
-        _check_out(Path(args.out))
+        check_output_dir("--out", Path(args.out))
         if args.export is not None:
             _check_export(Path(args.export), Path(args.out))
         import jax  # the device count starts the backend; it compiles nothing

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import sys
 
-from benchmarks.common import OneLineParser, check_output_file, check_scene, fail
+from benchmarks.common import OneLineParser, check_output_file, check_scene, fail, open_policy
 
 
 def _parser() -> OneLineParser:
@@ -34,33 +34,6 @@ def _parser() -> OneLineParser:
     return p
 
 
-def _check_policy(flag: str, path, task: str, vision: bool) -> tuple:
-    """ValueError naming ``flag`` unless ``path`` is a diffusion policy of ``task`` that sees
-    point clouds (``vision``) or states; returns its (config, params, normalizer), every
-    array read and checked (`dpadapt_jax.checkpoint.load_policy`: no compile)."""
-    from dpadapt_jax import checkpoint
-
-    if not path.exists():
-        raise ValueError(f"{flag} {str(path)!r} does not exist")
-    try:
-        meta = checkpoint.read_meta(path)
-    except Exception as err:  # orbax raises several types for a non-checkpoint
-        raise ValueError(f"{flag} {str(path)!r} is not a policy checkpoint ({err})") from None
-    trained = (meta.get("dataset") or {}).get("task")
-    if trained != task:
-        raise ValueError(f"{flag} {str(path)!r} was trained on task {trained!r}, not {task!r}")
-    if meta["policy_config"].get("kind") != "diffusion":
-        raise ValueError(f"{flag} {str(path)!r} is not a diffusion policy")
-    if (meta["policy_config"].get("vision") is not None) != vision:
-        raise ValueError(
-            f"{flag} {str(path)!r} is not a {'point-cloud' if vision else 'state'} policy"
-        )
-    try:
-        return checkpoint.load_policy(path)
-    except ValueError as err:
-        raise ValueError(f"{flag} {str(path)!r}: {err}") from None
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from pathlib import Path
@@ -74,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         check_range("--repeats", args.repeats, 1, 100, integer=True)
         check_output_file("--out", Path(args.out))
         loaded = {
-            flag: _check_policy(flag, Path(path), args.task, vision)
+            flag: open_policy(flag, Path(path), args.task, vision=vision)[1]
             for flag, path, vision in (
                 ("--state-checkpoint", args.state_checkpoint, False),
                 ("--vision-checkpoint", args.vision_checkpoint, True),

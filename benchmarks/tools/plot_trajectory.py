@@ -220,30 +220,9 @@ def check_policy(policy: Path, task: str, has_cup: bool) -> tuple[dict, tuple]:
             f"--policy {str(policy)!r} does not exist: train and export one with "
             f"python -m benchmarks.train --task {task} ... --export DIR"
         )
-    from dpadapt_jax.checkpoint import load_policy, read_meta
+    from benchmarks.common import open_policy
 
-    try:
-        meta = read_meta(policy)
-    except ValueError as err:
-        raise ValueError(f"--policy {str(policy)!r}: {err}") from None
-    except Exception as err:  # a damaged checkpoint: orbax raises many kinds
-        raise ValueError(f"--policy {str(policy)!r} cannot be read: {err}") from None
-    trained = (meta.get("dataset") or {}).get("task")
-    if trained != task:
-        raise ValueError(f"--policy {str(policy)!r} was trained on task {trained!r}, not {task!r}")
-    kind = meta["policy_config"].get("kind")
-    if kind != "diffusion":
-        raise ValueError(f"--policy {str(policy)!r} is a {kind!r} policy; need a diffusion one")
-    obs_dim = OBS_SIZE + (3 if has_cup else 0)
-    if meta["policy_config"].get("obs_dim") != obs_dim:
-        raise ValueError(
-            f"--policy {str(policy)!r} has obs_dim {meta['policy_config'].get('obs_dim')}, "
-            f"task {task} observes {obs_dim}"
-        )
-    try:
-        return meta, load_policy(policy)
-    except ValueError as err:
-        raise ValueError(f"--policy {str(policy)!r}: {err}") from None
+    return open_policy("--policy", policy, task, obs_dim=OBS_SIZE + (3 if has_cup else 0))
 
 
 # --- rendering backend ------------------------------------------------------------------------

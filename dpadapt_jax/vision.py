@@ -143,10 +143,9 @@ def dataset_scene(meta: Mapping[str, Any]):
     """The task environment a dataset was collected in (`envs.load` of the task, robot,
     gripper and task config that its ``meta.json`` records)."""
     from envs import load
-    from envs.tasks import make_config
+    from envs.tasks import config_from_json
 
-    options = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["config"].items()}
-    config = make_config(meta["task"], **options)
+    config = config_from_json(meta["task"], meta["config"])
     return load(meta["task"], robot=meta["robot"], gripper=meta["gripper"], config=config)
 
 
@@ -157,11 +156,10 @@ def check_dataset_view(camera: CameraSpec, dataset) -> float:
 
     from envs.cameras import check_sees_workspace
     from envs.scene import make_model
-    from envs.tasks import make_config
+    from envs.tasks import config_from_json
 
     meta = dataset.meta
-    options = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["config"].items()}
-    config = make_config(meta["task"], **options)
+    config = config_from_json(meta["task"], meta["config"])
     m = make_model(meta["robot"], meta["gripper"], meta["task"], **config.scene_options())
     if dataset.qpos.shape[1] != m.nq:
         raise ValueError(

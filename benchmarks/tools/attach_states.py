@@ -70,10 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         dataset = load_dataset(args.data)
         run = _recorded_run(dict(dataset.meta))
-        from envs.tasks import make_config
+        from envs.tasks import config_from_json
 
-        options = {k: tuple(v) if isinstance(v, list) else v for k, v in run["config"].items()}
-        config = make_config(run["task"], **options)
+        config = config_from_json(run["task"], run["config"])
         if not can_write_dir(Path(args.data)):  # states.npz and meta.json are written there
             raise ValueError(f"--data {args.data!r} is not writable")
     except ValueError as err:

@@ -59,6 +59,14 @@ def make_config(task: str, config=None, **overrides):
     return config.replace(**overrides) if overrides else config
 
 
+def config_from_json(task: str, fields: dict):
+    """The config of ``task`` that a JSON record holds (``dataclasses.asdict`` of one, as a
+    dataset's ``meta.json`` keeps it: lists become tuples); bad fields are a ValueError."""
+    return make_config(
+        task, **{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
+    )
+
+
 def load(
     task: str,
     robot: str | RobotSpec = "franka",

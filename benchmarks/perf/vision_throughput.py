@@ -88,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         vision_config = config.vision or vision_config
         run = ro.make_rollout(env, [(config, normalizer)], n_chunks=args.chunks, record=())
         switches = me.mixed_batch([method] * args.batch, config.num_inference_steps)
+        print(f"{name}: compiling, then {args.repeats} timed calls", flush=True)
         timing, _ = time_compiled(
             lambda p=params, r=run, s=switches: r((p,), keys, configs, s), (), args.repeats
         )
@@ -120,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         ("depth", jax.jit(depth_only), (state.data,)),
         ("cloud", jax.jit(clouds), (state.data, jax.random.PRNGKey(2))),
     ):
+        print(f"render {name}: compiling, then {args.repeats} timed calls", flush=True)
         timing, _ = time_compiled(fn, fargs, args.repeats)
         timing["frames_per_s"] = args.batch / timing["steady_median_s"]
         record[f"render_{name}"] = {

@@ -86,9 +86,11 @@ def open_policy(
     kind: str = "diffusion",
     obs_dim: int | None = None,
     vision: bool | None = None,
+    grasp_map: bool | None = None,
 ) -> tuple[dict, tuple]:
     """ValueError naming ``flag`` unless ``path`` is a policy checkpoint of ``task`` and of
-    ``kind`` (with ``obs_dim`` observations, and seeing point clouds or not, where given);
+    ``kind`` (with ``obs_dim`` observations, seeing point clouds or not, and reading the
+    grasp map G*prob or not, where given);
     returns its meta and `dpadapt_jax.checkpoint.load_policy`'s (config, params, normalizer):
     every array read and checked, nothing compiled."""
     from dpadapt_jax import checkpoint
@@ -112,6 +114,12 @@ def open_policy(
     if vision is not None and sees != vision:
         what, other = ("point-cloud", "state") if sees else ("state", "point-cloud")
         raise ValueError(f"{name} is a {what} policy, expected a {other} one")
+    has_map = sees and pc["vision"].get("grasp_map") is not None
+    if grasp_map is not None and sees and has_map != grasp_map:
+        what, other = ("with", "without") if has_map else ("without", "with")
+        raise ValueError(
+            f"{name} is a point-cloud policy {what} the grasp map G*prob, expected one {other} it"
+        )
     try:
         return meta, checkpoint.load_policy(path)
     except ValueError as err:

@@ -171,7 +171,11 @@ def _parser() -> argparse.ArgumentParser:
         help="gripper grid from G0, per field a value or start:stop:count, e.g. "
         "tcp_offset=0.06:0.24:10,max_opening=0.06:0.12:4; fields: " + ", ".join(GRID_FIELDS),
     )
-    p.add_argument("--methods", help=f"comma list or 'all': {', '.join(METHODS)}")
+    p.add_argument(
+        "--methods",
+        help=f"comma list or 'all' (the point-cloud rows where their policy exists): "
+        f"{', '.join(METHODS)}",
+    )
     p.add_argument("--episodes", type=int, help="episodes per cell")
     p.add_argument("--seed", type=int, help="episode keys (default 0)")
     p.add_argument("--max-steps", type=int, help="episode length limit (default: the task's)")
@@ -184,6 +188,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--bc-checkpoint", help="BC policy (default results/policies/TASK/bc)")
     p.add_argument(
         "--dp3-checkpoint", help="point-cloud diffusion policy (default results/policies/TASK/dp3)"
+    )
+    p.add_argument(
+        "--ours-checkpoint",
+        help="point-cloud policy with the grasp map G*prob (default results/policies/TASK/ours)",
     )
     p.add_argument(
         "--devices", type=int, help="devices to shard each batch over (default: all local)"
@@ -285,6 +293,27 @@ def _check_writable(path: Path) -> None:
         check_output_file("--out", p)
 
 
+def _checkpoint_path(args: argparse.Namespace, task: str, policy: str) -> Path:
+    """The checkpoint of trained policy ``policy``: its flag's value or the default path."""
+    from dpadapt_jax import methods as me
+
+    flag = me.POLICIES[policy].flag
+    return Path(getattr(args, flag.lstrip("-").replace("-", "_")) or POLICY_ROOT / task / policy)
+
+
+def _all_methods(args: argparse.Namespace, task: str) -> list[str]:
+    """``--methods all``: every row of the state policy, BC and the oracle, and the rows of the
+    point-cloud policies whose checkpoint is given or shipped for the task."""
+    from dpadapt_jax import methods as me
+
+    keep = []
+    for name, spec in me.METHODS.items():
+        source = me.POLICIES[spec.policy]
+        if not source.vision or _checkpoint_path(args, task, spec.policy).exists():
+            keep.append(name)
+    return keep
+
+
 def _check_policy(path: Path, task: str, policy: str, obs_dim: int) -> tuple:
     """ValueError naming the policy's flag unless ``path`` is a usable policy of ``task``
     (`benchmarks.common.open_policy`); returns its (config, params, normalizer)."""
@@ -292,7 +321,13 @@ def _check_policy(path: Path, task: str, policy: str, obs_dim: int) -> tuple:
 
     source = me.POLICIES[policy]
     _, loaded = open_policy(
-        source.flag, path, task, kind=source.kind, obs_dim=obs_dim, vision=source.vision
+        source.flag,
+        path,
+        task,
+        kind=source.kind,
+        obs_dim=obs_dim,
+        vision=source.vision,
+        grasp_map=source.grasp_map if source.vision else None,
     )
     return loaded
 
@@ -405,7 +440,10 @@ def check_arguments(args: argparse.Namespace) -> dict:
     for g in grippers:
         check_pairing(ROBOTS[v["robot"]], g)
 
-    methods = list(me.METHODS) if v["methods"] == "all" else _split(v["methods"] or "")
+    if v["methods"] == "all":
+        methods = _all_methods(args, v["task"])
+    else:
+        methods = _split(v["methods"] or "")
     if not methods:
         raise ValueError("--methods is empty")
     for m in methods:
@@ -433,9 +471,7 @@ def check_arguments(args: argparse.Namespace) -> dict:
         if policy == "oracle":
             continue
         flag = me.POLICIES[policy].flag
-        path = Path(
-            getattr(args, flag.lstrip("-").replace("-", "_")) or POLICY_ROOT / v["task"] / policy
-        )
+        path = _checkpoint_path(args, v["task"], policy)
         if not path.exists():
             raise ValueError(f"{flag} {str(path)!r} does not exist")
         checkpoints.append((policy, path))

@@ -3,7 +3,7 @@
     python -m benchmarks.train --task pick_place --data DATA_DIR --out RUN_DIR \
         [--config tiny|small|default] [--policy diffusion|bc] [--steps N] [--seed S] \
         [--export POLICY_DIR] [--observation state|pointcloud] [--camera scene|hand] \
-        [--camera-size WxH] [--points N] [--sampler fps|random]
+        [--camera-size WxH] [--points N] [--sampler fps|random] [--grasp-map GGCNN_DIR]
 
 Everything (arguments, dataset, configs, an existing run in --out, where --out and --export
 can be written) is checked before anything is compiled or written; a problem prints one line
@@ -18,7 +18,10 @@ must not exist and can be created.
 with the named camera (`envs.cameras`), at its own resolution unless ``--camera-size`` gives
 one, down-sampled to ``--points`` (default 512) by ``--sampler``. A camera that sees none of
 the workspace in the dataset's first step, or more points than pixels, is refused up front.
-Such a policy is what ``python -m benchmarks.sweep --dp3-checkpoint`` reads.
+Such a policy is what ``python -m benchmarks.sweep --dp3-checkpoint`` reads. With
+``--grasp-map DIR`` (a GG-CNN that ``benchmarks.train_ggcnn`` trained) each point also carries
+the hand-eye grasp map G*prob (`dpadapt_jax.ggcnn`); the GG-CNN's weights become part of the
+policy and stay frozen: what ``--ours-checkpoint`` reads.
 """
 
 from __future__ import annotations
@@ -61,6 +64,11 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--camera-size", help="pointcloud: WxH pixels (default the camera's)")
     parser.add_argument("--points", type=int, default=512, help="pointcloud: points per cloud")
     parser.add_argument("--sampler", default="fps", help="pointcloud: fps or random")
+    parser.add_argument(
+        "--grasp-map",
+        help="pointcloud: a GG-CNN directory (benchmarks.train_ggcnn --out): the points get "
+        "the grasp map G*prob as a fourth channel",
+    )
     return parser
 
 
@@ -90,6 +98,8 @@ def _vision(args: argparse.Namespace, dataset):
             f"unknown --observation {args.observation!r}; known: {', '.join(OBSERVATIONS)}"
         )
     if args.observation == "state":
+        if args.grasp_map is not None:
+            raise ValueError("--grasp-map goes with --observation pointcloud")
         return None
     from dpadapt_jax import pointcloud as pc
     from dpadapt_jax import vision as vz
@@ -114,7 +124,13 @@ def _vision(args: argparse.Namespace, dataset):
             "from the states (collect it again with benchmarks.collect, which records them)"
         )
     vz.check_dataset_view(camera, dataset)
-    return vz.VisionConfig(camera=camera, cloud=cloud)
+    grasp_map = None
+    if args.grasp_map is not None:
+        from dpadapt_jax import ggcnn
+
+        grasp_map, weights, _ = ggcnn.load(args.grasp_map)
+        args.grasp_weights = weights
+    return vz.VisionConfig(camera=camera, cloud=cloud, grasp_map=grasp_map)
 
 
 def _configs(args: argparse.Namespace, obs_dim: int, action_dim: int, vision=None):
@@ -175,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
             args.out,
             progress=not args.no_progress,
             devices=args.devices,
+            grasp=getattr(args, "grasp_weights", None),
         )
     except ValueError as err:  # an existing run in --out that does not match or is damaged
         _fail(f"benchmarks.train: error: --out {args.out!r}: {err}")

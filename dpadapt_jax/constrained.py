@@ -262,7 +262,7 @@ def constrained_predict(
       switch: `MethodSwitch` [K masks].
       context: `InferenceContext`.
       layout: `ObsLayout` of the observations; settings: `ProjectionSettings`.
-      clouds, cloud_ok: a point-cloud policy's frames [To, N, 3] and [To, N] (the robot
+      clouds, cloud_ok: a point-cloud policy's frames [To, N, C] and [To, N] (the robot
         state it reads is adapted as the state policies' is; the picture is not).
 
     Returns:

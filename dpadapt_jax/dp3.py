@@ -91,7 +91,8 @@ class StateMLP(nn.Module):
 class PointCloudCondition(nn.Module):
     """The global condition from ``To`` frames of point clouds and robot states.
 
-    ``clouds [B, To, N, 3]``, ``cloud_ok [B, To, N]`` bool, ``state [B, To, Ds]`` ->
+    ``clouds [B, To, N, C]`` (x, y, z and any further per-point channels, such as the grasp
+    map's mask), ``cloud_ok [B, To, N]`` bool, ``state [B, To, Ds]`` ->
     ``[B, To * (out_dim + state_dims[-1])]``: frame 0's point feature, frame 0's state
     feature, frame 1's point feature, and so on. One `PointNet` and one `StateMLP` are shared
     by all frames.
@@ -103,8 +104,8 @@ class PointCloudCondition(nn.Module):
 
     @nn.compact
     def __call__(self, clouds: jax.Array, cloud_ok: jax.Array, state: jax.Array) -> jax.Array:
-        if clouds.ndim != 4 or clouds.shape[-1] != 3:
-            raise ValueError(f"clouds must be [B, To, N, 3], got shape {clouds.shape}")
+        if clouds.ndim != 4 or clouds.shape[-1] < 3:
+            raise ValueError(f"clouds must be [B, To, N, C >= 3], got shape {clouds.shape}")
         if cloud_ok.shape != clouds.shape[:-1]:
             raise ValueError(f"cloud_ok must be {clouds.shape[:-1]}, got {cloud_ok.shape}")
         if state.ndim != 3 or state.shape[:2] != clouds.shape[:2]:

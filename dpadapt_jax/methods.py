@@ -38,18 +38,20 @@ _GUIDANCE_MODES = ("none", "last")
 @dataclasses.dataclass(frozen=True)
 class PolicySource:
     """A trained policy that method rows run: its network kind, whether it sees point
-    clouds (``PolicyConfig.vision``), and the sweep flag that names its checkpoint (default
-    ``results/policies/TASK/<name>``)."""
+    clouds (``PolicyConfig.vision``) and the grasp map G*prob (``vision.grasp_map``), and the
+    sweep flag that names its checkpoint (default ``results/policies/TASK/<name>``)."""
 
     kind: str
     vision: bool
     flag: str
+    grasp_map: bool = False
 
 
 POLICIES: Mapping[str, PolicySource] = MappingProxyType(
     {
         "diffusion": PolicySource("diffusion", False, "--checkpoint"),
         "dp3": PolicySource("diffusion", True, "--dp3-checkpoint"),
+        "ours": PolicySource("diffusion", True, "--ours-checkpoint", grasp_map=True),
         "bc": PolicySource("bc", False, "--bc-checkpoint"),
         "oracle": PolicySource("oracle", False, ""),
     }
@@ -143,6 +145,21 @@ METHODS: Mapping[str, MethodSpec] = MappingProxyType(
                 "last",
                 description="DP3 with adaptation + projection",
                 policy="dp3",
+            ),
+            MethodSpec(
+                "ours_wo_ap",
+                "diffusion",
+                False,
+                description="point cloud + grasp map G*prob, as trained (paper: Ours w/o AP)",
+                policy="ours",
+            ),
+            MethodSpec(
+                "ours",
+                "diffusion",
+                True,
+                "last",
+                description="point cloud + grasp map G*prob + adaptation + projection",
+                policy="ours",
             ),
             MethodSpec("bc", "bc", False, description="deterministic MLP behaviour cloning"),
             MethodSpec("oracle", "oracle", False, description="scripted expert, true geometry"),

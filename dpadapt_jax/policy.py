@@ -19,6 +19,7 @@ from dpadapt_jax.bc import BCMLP
 from dpadapt_jax.config import PolicyConfig
 from dpadapt_jax.diffusion import Hook, cosine_schedule, ddim_sample
 from dpadapt_jax.dp3 import PointCloudCondition
+from dpadapt_jax.ggcnn import init_ggcnn
 from dpadapt_jax.unet import ConditionalUnet1D
 
 
@@ -49,7 +50,8 @@ def make_encoder(config: PolicyConfig) -> PointCloudCondition:
 def init_params(config: PolicyConfig, key: jax.Array) -> Any:
     """Fresh parameters (a pytree of float32 arrays); jitted, as eager flax init dispatches
     (and compiles) op by op. A point-cloud policy's are ``{"network": ..., "encoder": ...}``
-    (the denoiser or MLP, and DP3's encoder, trained together)."""
+    (the denoiser or MLP, and DP3's encoder, trained together); with a grasp map also
+    ``"grasp"``, its GG-CNN (`dpadapt_jax.ggcnn`), which training loads and keeps frozen."""
     cond = jnp.zeros((1, config.obs_cond_dim), jnp.float32)
     model = make_model(config)
     k_net, k_enc = jax.random.split(key) if config.vision is not None else (key, None)
@@ -61,10 +63,20 @@ def init_params(config: PolicyConfig, key: jax.Array) -> Any:
     if config.vision is None:
         return net
     v, to = config.vision, config.n_obs_steps
-    clouds = jnp.zeros((1, to, v.cloud.n_points, 3), jnp.float32)
+    clouds = jnp.zeros((1, to, v.cloud.n_points, v.point_dim), jnp.float32)
     ok = jnp.ones((1, to, v.cloud.n_points), bool)
     state = jnp.zeros((1, to, v.state_size), jnp.float32)
-    return {"network": net, "encoder": make_encoder(config).init(k_enc, clouds, ok, state)}
+    params = {"network": net, "encoder": make_encoder(config).init(k_enc, clouds, ok, state)}
+    if v.grasp_map is not None:
+        params["grasp"] = init_ggcnn(v.grasp_map, jax.random.fold_in(key, 2))
+    return params
+
+
+def grasp_params(config: PolicyConfig, params: Any) -> Any:
+    """The GG-CNN weights of a policy with a grasp map (None without one)."""
+    if config.vision is None or config.vision.grasp_map is None:
+        return None
+    return params["grasp"]
 
 
 def network_params(config: PolicyConfig, params: Any) -> Any:
@@ -82,7 +94,8 @@ def observation_condition(
     """The global condition [..., obs_cond_dim] of normalized observations [..., To, Do].
 
     A state policy flattens them. A point-cloud policy encodes each frame's cloud
-    ([..., To, N, 3] world frame, ok [..., To, N]; mapped from its crop box to [-1, 1]) and
+    ([..., To, N, point_dim] world frame, ok [..., To, N]; x, y, z mapped from its crop box
+    to [-1, 1]) and
     the robot-state part of its observation with DP3's encoder; leading axes are a batch.
     """
     if config.vision is None:
@@ -162,7 +175,7 @@ def predict_action(
     cloud_ok: jax.Array | None = None,
 ) -> jax.Array:
     """Action chunk [H, Da] in data units for obs_history [To, Do] in data units (and, for a
-    point-cloud policy, the frames' clouds [To, N, 3] and ok [To, N])."""
+    point-cloud policy, the frames' clouds [To, N, C] and ok [To, N])."""
     expected = (config.n_obs_steps, config.obs_dim)
     if obs_history.shape != expected:
         raise ValueError(f"obs_history has shape {obs_history.shape}, expected {expected}")

@@ -35,6 +35,7 @@ from dpadapt_jax import constrained, safety
 from dpadapt_jax import normalizer as nz
 from dpadapt_jax import projection as proj
 from dpadapt_jax.config import PolicyConfig
+from dpadapt_jax.policy import grasp_params
 from dpadapt_jax.vision import frames_from_qpos
 from envs.grippers import BASE_GRIPPER, GripperSpec, get_gripper
 from envs.tasks import outcomes as oc
@@ -158,20 +159,29 @@ def policy_actor(
     selecting = oracle or n_policies > 1
     layout = env.obs_layout
     to, ta = (configs[0].n_obs_steps, configs[0].n_action_steps) if configs else (1, 1)
+
     # The cameras the policies read (each rendered once a decision, for every policy that
     # reads it); with any, the history keeps each step's MuJoCo positions beside its
-    # observation, and a decision renders its To frames from them.
-    visions = tuple(dict.fromkeys(c.vision for c in configs if c.vision is not None))
+    # observation, and a decision renders its To frames from them. A policy with a grasp map
+    # has frames of its own (they depend on its GG-CNN's weights).
+    def frame_key(j, vision):
+        return vision if vision.grasp_map is None else (vision, j)
+
+    views = {
+        frame_key(j, c.vision): (j, c.vision) for j, c in enumerate(configs) if c.vision is not None
+    }
+    visions = tuple(views)
 
     def observe(state):
         return state.obs, state.data.qpos
 
-    def render(state, qpos_history, key):
+    def render(state, qpos_history, key, params):
         m = env.model_at(state.config)
         frames = {}
-        for j, vision in enumerate(visions):
-            k = jax.random.fold_in(key, j)
-            frames[vision] = frames_from_qpos(vision, m, state.data, qpos_history, k)
+        for i, (name, (j, vision)) in enumerate(views.items()):
+            k = jax.random.fold_in(key, i)
+            grasp = grasp_params(configs[j], params[j])
+            frames[name] = frames_from_qpos(vision, m, state.data, qpos_history, k, grasp)
         return frames
 
     def prepare(shared, configs_b, inputs):
@@ -191,7 +201,8 @@ def policy_actor(
         frames = {}
         if visions:
             history, qpos_history = history
-            frames = render(state, qpos_history, jax.random.fold_in(k_policy, _RENDER_STREAM + i))
+            key_render = jax.random.fold_in(k_policy, _RENDER_STREAM + i)
+            frames = render(state, qpos_history, key_render, params)
         source = inputs["source"]
         opening = state.obs[layout.width]
         closed_on = (opening >= oc.MISS_RATIO * width) & (opening <= width + oc.RELEASE_MARGIN)
@@ -211,9 +222,9 @@ def policy_actor(
                 ctx,
                 layout=layout,
                 settings=settings,
-                **_scene_inputs(frames, config.vision),
+                **_scene_inputs(frames, config.vision, j),
             )
-            for config, p, nrm in zip(configs, params, normalizers, strict=True)
+            for j, (config, p, nrm) in enumerate(zip(configs, params, normalizers, strict=True))
         ]
         if selecting:  # each episode keeps its own policy's chunk and stats
             pick = jnp.minimum(source, n_policies - 1)
@@ -253,10 +264,10 @@ def policy_actor(
 _RENDER_STREAM = 1 << 20
 
 
-def _scene_inputs(frames: dict, vision) -> dict:
+def _scene_inputs(frames: dict, vision, j: int) -> dict:
     if vision is None:
         return {}
-    clouds, ok = frames[vision]
+    clouds, ok = frames[vision if vision.grasp_map is None else (vision, j)]
     return {"clouds": clouds, "cloud_ok": ok}
 
 

@@ -22,6 +22,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -34,7 +35,13 @@ from dpadapt_jax.config import PolicyConfig, TrainConfig
 from dpadapt_jax.data import Dataset, load_dataset, window_indices
 from dpadapt_jax.diffusion import cosine_schedule, ddpm_loss
 from dpadapt_jax.files import portable_path, write_atomic
-from dpadapt_jax.policy import init_params, make_model, network_params, observation_condition
+from dpadapt_jax.policy import (
+    grasp_params,
+    init_params,
+    make_model,
+    network_params,
+    observation_condition,
+)
 from envs.checks import check_range
 
 LOG_FILE = "log.jsonl"
@@ -53,7 +60,7 @@ class TrainState:
 @struct.dataclass
 class TrainData:
     """Normalized obs [N, Do], normalized action [N, Da], window step indices int32 [W, H];
-    for a point-cloud policy the clouds [N, n_points, 3] and ok [N, n_points] of every step
+    for a point-cloud policy the clouds [N, n_points, point_dim] and ok [N, n_points] of every step
     (rendered from the dataset's states), else None."""
 
     obs: jax.Array
@@ -138,7 +145,7 @@ def make_train_data(
 def sample_batch(
     policy_config: PolicyConfig, data: TrainData, key: jax.Array, batch_size: int
 ) -> tuple[tuple[Any, Any, Any], jax.Array]:
-    """B windows drawn uniformly with replacement -> ((obs [B, To, Do], clouds [B, To, N, 3],
+    """B windows drawn uniformly with replacement -> ((obs [B, To, Do], clouds [B, To, N, C],
     ok [B, To, N]), action [B, H, Da]); the clouds are None for a state policy."""
     rows = jax.random.randint(key, (batch_size,), 0, data.windows.shape[0])
     steps = data.windows[rows]
@@ -199,6 +206,11 @@ def train_step(
     params = optax.apply_updates(state.params, updates)
     decay = ema_decay(train_config, state.step)
     ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.ema_params, params)
+    if grasp_params(policy_config, state.params) is not None:
+        # The grasp map's GG-CNN is trained on its own (benchmarks.train_ggcnn) and frozen
+        # here: put back exactly (AdamW's decoupled weight decay would shrink it).
+        params = {**params, "grasp": state.params["grasp"]}
+        ema = {**ema, "grasp": state.ema_params["grasp"]}
     new_state = TrainState(step=state.step + 1, params=params, ema_params=ema, opt_state=opt_state)
     return new_state, loss
 
@@ -258,12 +270,35 @@ def read_log(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+def _with_grasp(state: TrainState, grasp: Any) -> TrainState:
+    # Two copies: the training step donates its state, and one buffer may not be donated twice.
+    params = jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), grasp)
+    ema = jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), grasp)
+    return state.replace(
+        params={**state.params, "grasp": params}, ema_params={**state.ema_params, "grasp": ema}
+    )
+
+
+def _same_tree(a: Any, b: Any) -> bool:
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    same_structure = jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    return same_structure and all(
+        np.shape(x) == np.shape(y) and np.array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(la, lb, strict=True)
+    )
+
+
 def render_dataset(
-    policy_config: PolicyConfig, dataset: Dataset, seed: int = 0, progress: bool = False
+    policy_config: PolicyConfig,
+    dataset: Dataset,
+    seed: int = 0,
+    progress: bool = False,
+    grasp: Any = None,
 ) -> tuple[Any, Any]:
-    """The clouds [N, n_points, 3] and ok [N, n_points] of every step of ``dataset``, rendered
-    from its states in the scene it was collected in (its task, robot, gripper and task
-    config, as ``meta.json`` records them) with ``policy_config.vision``'s camera."""
+    """The clouds [N, n_points, point_dim] and ok [N, n_points] of every step of ``dataset``,
+    rendered from its states in the scene it was collected in (its task, robot, gripper and
+    task config, as ``meta.json`` records them) with ``policy_config.vision``'s camera (and,
+    with a grasp map, its GG-CNN weights ``grasp``)."""
     from dpadapt_jax.vision import dataset_clouds, dataset_scene
 
     env = dataset_scene(dataset.meta)
@@ -272,7 +307,13 @@ def render_dataset(
         raise ValueError(f"the dataset's qpos has {dataset.qpos.shape[1]} entries, its scene {nq}")
     d = jax.tree_util.tree_map(lambda x: x[0], env.init_data)
     return dataset_clouds(
-        policy_config.vision, env.model_at(0), d, dataset.qpos, seed=seed, progress=progress
+        policy_config.vision,
+        env.model_at(0),
+        d,
+        dataset.qpos,
+        seed=seed,
+        progress=progress,
+        grasp_params=grasp,
     )
 
 
@@ -284,6 +325,7 @@ def train(
     steps: int | None = None,
     progress: bool = True,
     devices: int = 1,
+    grasp: Any = None,
 ) -> TrainState:
     """Train until ``steps`` updates (default ``total_steps``), resuming from ``out_dir``.
 
@@ -292,6 +334,9 @@ def train(
     has checkpoints) the stored configs and dataset fingerprint; any problem is a ValueError.
     ``devices`` > 1 splits each batch over that many devices (``batch_size`` must divide).
     Returns the final TrainState (the restored one if ``out_dir`` already reached ``steps``).
+    A policy with a grasp map needs ``grasp``, its trained GG-CNN's weights
+    (`dpadapt_jax.ggcnn.load`): they go into ``params["grasp"]`` and stay frozen; a run
+    resumed with other weights than it started with is refused.
     """
     steps = train_config.total_steps if steps is None else steps
     total = train_config.total_steps
@@ -307,6 +352,11 @@ def train(
             raise ValueError(
                 f"policy_config.{name}={getattr(policy_config, name)} but the dataset has {have}"
             )
+    has_map = policy_config.vision is not None and policy_config.vision.grasp_map is not None
+    if has_map != (grasp is not None):
+        raise ValueError(
+            "a policy with a grasp map needs its GG-CNN's weights (grasp), and only such a one"
+        )
     if policy_config.vision is not None and not dataset.has_states:
         raise ValueError(
             f"dataset {portable_path(dataset_dir)} has no states.npz: a point-cloud policy "
@@ -325,6 +375,8 @@ def train(
     if resume_step is None:
         normalizer = nz.fit_policy(dataset.obs, dataset.action)
         state = make_train_state(policy_config, train_config)
+        if has_map:
+            state = _with_grasp(state, grasp)
     else:  # restore checks the stored configs before it reads any array
         target = jax.eval_shape(functools.partial(make_train_state, policy_config, train_config))
         state, normalizer, meta = checkpoint.restore(
@@ -335,13 +387,17 @@ def train(
                 f"{out_dir} was trained on dataset {meta['dataset']['path']} "
                 f"(sha256 {meta['dataset']['sha256'][:12]}), not on {dataset_dir}"
             )
+        if has_map and not _same_tree(state.params["grasp"], grasp):
+            raise ValueError(f"{out_dir} was trained with other GG-CNN weights than these")
     # Restored arrays come back committed to a device, fresh ones not; commit both alike so
     # that a resumed run reuses the compiled step instead of compiling it again.
     placement = jax.local_devices()[0] if mesh is None else NamedSharding(mesh, PartitionSpec())
     state = jax.device_put(state, placement)
     clouds = cloud_ok = None
     if policy_config.vision is not None:
-        clouds, cloud_ok = render_dataset(policy_config, dataset, train_config.seed, progress)
+        clouds, cloud_ok = render_dataset(
+            policy_config, dataset, train_config.seed, progress, state.params.get("grasp")
+        )
     data = make_train_data(policy_config, dataset, normalizer, clouds, cloud_ok)
     data = jax.device_put(data, placement)
     out_dir.mkdir(parents=True, exist_ok=True)

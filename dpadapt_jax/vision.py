@@ -14,6 +14,10 @@ boundary for the To frames the policy reads (the positions of those steps are ke
 unroll's history). The same function on both sides: the policy sees in closed loop what it
 saw in training, except for what the new gripper changes in the picture.
 
+With a grasp map (``VisionConfig.grasp_map``, `dpadapt_jax.ggcnn`) the same frame also renders
+the hand-eye camera, runs the policy's GG-CNN on it, and marks each point of the cloud that
+projects into the G*prob disc: the points get a fourth channel.
+
 The robot state a vision policy reads is the leading ``state_size`` entries of the
 observation (flange position, tool rotation, jaw opening: ``envs.tasks.layout``); the object
 pose and the task target are not read: the policy sees the scene instead.
@@ -31,6 +35,7 @@ import numpy as np
 from mujoco import mjx
 
 from dpadapt_jax import pointcloud as pc
+from dpadapt_jax.ggcnn import GraspMapConfig, hand_view_map, point_mask
 from envs.cameras import SCENE_CAMERA, CameraSpec, camera_pose, depth_to_points, render_depth
 from envs.checks import check_range
 
@@ -63,6 +68,10 @@ class VisionConfig:
       point_channels: DP3's per-point MLP widths; point_out_dim: the cloud feature size.
       state_mlp_dims: the robot-state MLP widths (its last is the state feature size).
       state_size: how many leading observation entries are the robot state.
+      grasp_map: the hand-eye G*prob (`dpadapt_jax.ggcnn.GraspMapConfig`), or None. With
+        one, every point gets a fourth channel: 1 where it projects into the step's G*prob
+        disc, else 0 (the paper's O* = G*prob x scene x adapted state; its GG-CNN weights are
+        the policy's ``params["grasp"]``, frozen in training).
     """
 
     camera: CameraSpec = SCENE_CAMERA
@@ -71,10 +80,15 @@ class VisionConfig:
     point_out_dim: int = 64
     state_mlp_dims: tuple[int, ...] = (64, 64)
     state_size: int = ROBOT_STATE_SIZE
+    grasp_map: GraspMapConfig | None = None
 
     def __post_init__(self):
         if not isinstance(self.camera, CameraSpec):
             raise ValueError(f"camera={self.camera!r} is out of range: allowed a CameraSpec")
+        if self.grasp_map is not None and not isinstance(self.grasp_map, GraspMapConfig):
+            raise ValueError(
+                f"grasp_map={self.grasp_map!r} is out of range: allowed a GraspMapConfig or None"
+            )
         if not isinstance(self.cloud, pc.PointCloudSpec):
             raise ValueError(f"cloud={self.cloud!r} is out of range: allowed a PointCloudSpec")
         pixels = self.camera.width * self.camera.height
@@ -91,11 +105,18 @@ class VisionConfig:
         check_range("point_out_dim", self.point_out_dim, 1, None, integer=True)
         check_range("state_size", self.state_size, 1, None, integer=True)
 
+    @property
+    def point_dim(self) -> int:
+        """Channels per point: x, y, z and, with a grasp map, the G*prob mask."""
+        return 3 if self.grasp_map is None else 4
+
     def normalize_points(self, points: jax.Array) -> jax.Array:
-        """World-frame points [..., 3] -> [-1, 1]^3 over the crop box (a fixed map, as the
-        policy normalizes its other inputs to [-1, 1]; nothing to fit)."""
+        """World-frame points [..., C] -> [-1, 1]^3 over the crop box in x, y, z (a fixed map,
+        as the policy normalizes its other inputs to [-1, 1]; nothing to fit); a mask
+        channel stays as it is."""
         lo, hi = np.asarray(self.cloud.box_lo), np.asarray(self.cloud.box_hi)
-        return ((points - (lo + hi) / 2) / ((hi - lo) / 2)).astype(points.dtype)
+        xyz = ((points[..., :3] - (lo + hi) / 2) / ((hi - lo) / 2)).astype(points.dtype)
+        return jnp.concatenate([xyz, points[..., 3:]], axis=-1)
 
     @property
     def frame_feature_dim(self) -> int:
@@ -106,8 +127,14 @@ class VisionConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready (tuples become lists)."""
-        return _listify(dataclasses.asdict(self))
+        """JSON-ready (tuples become lists; no ``grasp_map`` key when there is none, so the
+        configs of policies without one read as they always did)."""
+        out = _listify(dataclasses.asdict(self))
+        if self.grasp_map is None:
+            del out["grasp_map"]
+        else:
+            out["grasp_map"] = self.grasp_map.to_dict()
+        return out
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> VisionConfig:
@@ -122,6 +149,8 @@ class VisionConfig:
                 data["camera"] = CameraSpec(**_tuplify(data["camera"]))
             if "cloud" in data:
                 data["cloud"] = pc.PointCloudSpec(**_tuplify(data["cloud"]))
+            if data.get("grasp_map") is not None:
+                data["grasp_map"] = GraspMapConfig.from_dict(data["grasp_map"])
             return cls(**_tuplify(data))
         except TypeError as err:
             raise ValueError(f"VisionConfig: {err}") from None
@@ -172,25 +201,42 @@ def check_dataset_view(camera: CameraSpec, dataset) -> float:
 
 
 def render_frame(
-    vision: VisionConfig, m: mjx.Model, d: mjx.Data, key: jax.Array
+    vision: VisionConfig, m: mjx.Model, d: mjx.Data, key: jax.Array, grasp_params: Any = None
 ) -> tuple[jax.Array, jax.Array]:
-    """(cloud [N, 3] world frame, ok [N]) of the camera in ``d`` (kinematics done)."""
+    """(cloud [N, point_dim] world frame, ok [N]) of the camera in ``d`` (kinematics done).
+
+    With a grasp map, ``grasp_params`` are its GG-CNN's weights: the hand-eye view of ``d``
+    gives G*prob, and each point's fourth channel says whether it projects into the disc.
+    """
     pos, xmat = camera_pose(vision.camera, m, d)
     depth = render_depth(vision.camera, m, d)
     points, valid = depth_to_points(vision.camera, depth, pos, xmat)
-    return pc.process(vision.cloud, points, valid, key)
+    cloud, ok = pc.process(vision.cloud, points, valid, key)
+    if vision.grasp_map is None:
+        return cloud, ok
+    if grasp_params is None:
+        raise ValueError("a vision config with a grasp map needs its GG-CNN's grasp_params")
+    _, cam_pos, cam_xmat, centroid, found = hand_view_map(vision.grasp_map, grasp_params, m, d)
+    mask = point_mask(vision.grasp_map, cloud, cam_pos, cam_xmat, centroid, found)
+    return jnp.concatenate([cloud, mask[:, None].astype(cloud.dtype)], axis=-1), ok
 
 
 def frames_from_qpos(
-    vision: VisionConfig, m: mjx.Model, d: mjx.Data, qpos: jax.Array, key: jax.Array
+    vision: VisionConfig,
+    m: mjx.Model,
+    d: mjx.Data,
+    qpos: jax.Array,
+    key: jax.Array,
+    grasp_params: Any = None,
 ) -> tuple[jax.Array, jax.Array]:
-    """Clouds [F, N, 3] and ok [F, N] of F MuJoCo positions [F, nq] in the scene of ``m``.
+    """Clouds [F, N, point_dim] and ok [F, N] of F MuJoCo positions [F, nq] in the scene of
+    ``m`` (``grasp_params``: see `render_frame`).
 
     ``d`` supplies everything but the positions (any data of the model will do: rendering
     reads only the poses that the kinematics computes from ``qpos``).
     """
     keys = jax.random.split(key, qpos.shape[0])
-    return jax.vmap(lambda q, k: _from_qpos(vision, m, d, q, k))(qpos, keys)
+    return jax.vmap(lambda q, k: _from_qpos(vision, m, d, q, k, grasp_params))(qpos, keys)
 
 
 def dataset_clouds(
@@ -202,8 +248,10 @@ def dataset_clouds(
     seed: int = 0,
     batch: int = 256,
     progress: bool = False,
+    grasp_params: Any = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The clouds of every dataset step: float32 [N, n_points, 3] and bool [N, n_points].
+    """The clouds of every dataset step: float32 [N, n_points, point_dim] and bool
+    [N, n_points] (``grasp_params``: see `render_frame`).
 
     Rendered in batches of ``batch`` steps by one compiled program; step i's sampling key is
     ``fold_in(PRNGKey(seed), i)`` (the random sampler; FPS ignores it), so the clouds do not
@@ -215,18 +263,18 @@ def dataset_clouds(
     qpos = np.asarray(qpos, np.float32)
     steps = qpos.shape[0]
     base = jax.random.PRNGKey(seed)
-    render = jax.jit(jax.vmap(lambda q, k: _from_qpos(vision, m, d, q, k)))
+    render = jax.jit(jax.vmap(lambda q, k, g: _from_qpos(vision, m, d, q, k, g), (0, 0, None)))
     clouds, oks = [], []
     for first in tqdm(range(0, steps, batch), desc="render clouds", disable=not progress):
         idx = np.minimum(np.arange(first, first + batch), steps - 1)  # pad the last batch
         keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(idx))
-        cloud, ok = render(jnp.asarray(qpos[idx]), keys)
+        cloud, ok = render(jnp.asarray(qpos[idx]), keys, grasp_params)
         n = min(batch, steps - first)
         clouds.append(np.asarray(cloud[:n]))
         oks.append(np.asarray(ok[:n]))
     return np.concatenate(clouds).astype(np.float32), np.concatenate(oks)
 
 
-def _from_qpos(vision, m, d, q, key):
+def _from_qpos(vision, m, d, q, key, grasp_params=None):
     dk = mjx.kinematics(m, d.replace(qpos=q))
-    return render_frame(vision, m, dk, key)
+    return render_frame(vision, m, dk, key, grasp_params)

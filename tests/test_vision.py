@@ -21,12 +21,12 @@ from conftest import F32_ROUNDOFF
 
 import envs
 from benchmarks.collect import main as collect_main
-from dpadapt_jax import checkpoint, pointcloud, rollout, vision
+from dpadapt_jax import checkpoint, ggcnn, pointcloud, rollout, vision
 from dpadapt_jax import methods as me
 from dpadapt_jax.config import PolicyConfig, policy_config, train_config
 from dpadapt_jax.data import STATES_FILE, attach_states, load_dataset, save_dataset
 from dpadapt_jax.train import read_log, render_dataset, train
-from envs.cameras import SCENE_CAMERA
+from envs.cameras import HAND_CAMERA, SCENE_CAMERA
 
 REPO = Path(__file__).resolve().parents[1]
 # A 12 x 10 scene camera and 24 points: every part of the pipeline at a few pixels.
@@ -159,44 +159,54 @@ def test_training_and_rollout_render_alike(push_data):
 SWEEP_ARGS = ["--task", "push", "--robot", "franka", "--grippers", "G0,G1", "--max-steps", "8"]
 
 
-def test_point_cloud_methods_in_one_program(trained):
-    """dp3 and dp3_ap are switches of one point-cloud policy: one program runs both, and
-    the oracle beside them; dp3_ap projects in its last k_proj steps, dp3 never. (The
-    program of the sweep below: the same scene, policy and records.)"""
-    config, run = trained
-    restored, params, normalizer = checkpoint.load_policy(run)
+def test_point_cloud_methods_in_one_program(trained, ours_trained):
+    """dp3 and dp3_ap are switches of one point-cloud policy, ours and ours_wo_ap of the
+    grasp-map policy: one program runs both policies and the oracle beside them; a row with
+    projection projects in its last k_proj steps, one without never. (The program of the
+    sweep below: the same scene, policies and records.)"""
+    _, dp3_run = trained
+    _, ours_run, _ = ours_trained
+    dp3 = checkpoint.load_policy(dp3_run)
+    ours = checkpoint.load_policy(ours_run)
     env = envs.load("push", robot="franka", gripper=["G0", "G1"], object="block", max_steps=8)
-    program = rollout.make_rollout(env, [(restored, normalizer)], oracle=True, record=())
-    methods = ["dp3", "dp3_ap", "dp3_ap", "dp3"]
-    switches = me.mixed_batch(methods, restored.num_inference_steps)
+    policies = [(dp3[0], dp3[2]), (ours[0], ours[2])]
+    program = rollout.make_rollout(env, policies, oracle=True, record=())
+    methods = ["dp3_ap", "ours", "ours_wo_ap", "dp3"]
+    switches = me.mixed_batch(methods, dp3[0].num_inference_steps)
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     configs = jnp.asarray([0, 1, 1, 0], jnp.int32)
-    sources = jnp.asarray([0, 0, 0, 1], jnp.int32)  # the last episode is the oracle's
-    out = program((params,), keys, configs, switches, sources)
+    sources = jnp.asarray([0, 1, 1, 2], jnp.int32)  # the last episode is the oracle's
+    out = program((dp3[1], ours[1]), keys, configs, switches, sources)
     projections = np.asarray(out.stats.num_projections)
-    np.testing.assert_array_equal(projections, [0, 5, 5, 0])
+    np.testing.assert_array_equal(projections, [5, 5, 0, 0])
     assert np.all(np.asarray(out.length) >= 1)
     assert program.traces() == 1
     assert me.methods_of("dp3") == ("dp3", "dp3_ap")
-    assert "dp3" not in me.DIFFUSION_METHODS
+    assert me.methods_of("ours") == ("ours_wo_ap", "ours")
+    assert "dp3" not in me.DIFFUSION_METHODS and "ours" not in me.DIFFUSION_METHODS
 
 
-def test_smoke_sweep_with_point_cloud_rows(trained, tmp_path):
+def test_smoke_sweep_with_point_cloud_rows(trained, ours_trained, tmp_path):
     from benchmarks.report import read_rows
     from benchmarks.sweep import main
 
     _, run = trained
+    _, ours_run, _ = ours_trained
     out = tmp_path / "vision.csv"
-    argv = [*SWEEP_ARGS, "--methods", "dp3,dp3_ap,oracle", "--dp3-checkpoint", run]
+    methods = ("dp3", "dp3_ap", "ours", "oracle")
+    argv = [*SWEEP_ARGS, "--methods", ",".join(methods), "--dp3-checkpoint", run]
+    argv += ["--ours-checkpoint", ours_run]
     assert _run([*argv, "--episodes", 2, "--batch", 4, "--out", out, "--quiet"], main) == 0
     rows = read_rows(out)
     cells = {(r["gripper"], r["method"]) for r in rows}
-    assert cells == {(g, m) for g in ("G0", "G1") for m in ("dp3", "dp3_ap", "oracle")}
+    assert cells == {(g, m) for g in ("G0", "G1") for m in methods}
     for r in rows:
         assert r["episodes"] == "2"
-        label = "expert" if r["method"] == "oracle" else f"{Path(run).as_posix()}@6"
+        label = {"oracle": "expert", "ours": f"{Path(ours_run).as_posix()}@4"}.get(
+            r["method"], f"{Path(run).as_posix()}@6"
+        )
         assert r["checkpoint"] == label
-        assert (r["qp_max_violation"] != "") == (r["method"] == "dp3_ap")
+        assert (r["qp_max_violation"] != "") == (r["method"] in ("dp3_ap", "ours"))
 
 
 def test_train_cli_refuses_bad_vision_input(push_data, tmp_path):
@@ -289,3 +299,75 @@ def test_attach_states_reproduces_before_it_writes(push_data, tmp_path):
     assert _run(["--data", tampered, "--no-progress"], main) == 1
     assert sorted(p.name for p in tampered.iterdir()) == before
     assert not load_dataset(tampered).has_states
+
+
+# The grasp map G*prob at a few pixels: a 16 x 16 hand-eye camera and a 3-level GG-CNN of
+# 4 filters (random weights: these tests are of the pipeline, test_grasp_map of the network).
+TINY_MAP = ggcnn.GraspMapConfig(
+    camera=HAND_CAMERA.replace(width=16, height=16),
+    features=(4, 4, 4),
+    radius_px=ggcnn.paper_radius(HAND_CAMERA.replace(width=16, height=16)),
+)
+TINY_OURS = TINY_VISION.replace(grasp_map=TINY_MAP)
+
+
+@pytest.fixture(scope="module")
+def ours_trained(push_data, tmp_path_factory):
+    data = load_dataset(push_data)
+    config = policy_config("tiny", obs_dim=data.obs_dim, action_dim=7, vision=TINY_OURS)
+    tcfg = train_config("tiny", total_steps=4, warmup_steps=1, log_every=2, checkpoint_every=4)
+    tcfg = tcfg.replace(batch_size=8)
+    grasp = ggcnn.init_ggcnn(TINY_MAP, jax.random.key(7))
+    run = tmp_path_factory.mktemp("ours_run")
+    train(config, tcfg, push_data, run, progress=False, grasp=grasp)
+    return config, run, grasp
+
+
+def test_grasp_map_policy_trains_with_its_ggcnn_frozen(ours_trained, push_data, tmp_path):
+    config, run, grasp = ours_trained
+    restored, params, _ = checkpoint.load_policy(run)
+    assert restored == config and restored.vision.grasp_map == TINY_MAP
+    assert set(params) == {"network", "encoder", "grasp"}
+    for a, b in zip(
+        jax.tree_util.tree_leaves(params["grasp"]), jax.tree_util.tree_leaves(grasp), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # bit for bit
+    # Its clouds carry the G*prob mask as a fourth channel, 0 or 1.
+    data = load_dataset(push_data)
+    clouds, ok = render_dataset(config, data, grasp=grasp)
+    assert clouds.shape == (data.obs.shape[0], 24, 4)
+    assert set(np.unique(clouds[..., 3])) <= {0.0, 1.0}
+    # Resuming with other GG-CNN weights, or training one without them, is refused.
+    other = jax.tree_util.tree_map(lambda x: x + 1.0, grasp)
+    tcfg = train_config("tiny", total_steps=4, warmup_steps=1, log_every=2, checkpoint_every=4)
+    with pytest.raises(ValueError, match="other GG-CNN weights"):
+        train(config, tcfg.replace(batch_size=8), push_data, run, progress=False, grasp=other)
+    with pytest.raises(ValueError, match="needs its GG-CNN"):
+        train(config, train_config("tiny"), push_data, tmp_path / "x", progress=False)
+
+
+def test_sweep_refuses_a_policy_without_the_grasp_map(trained, ours_trained, tmp_path):
+    _, dp3_run = trained
+    _, ours_run, _ = ours_trained
+    cases = [
+        (["--methods", "ours", "--ours-checkpoint", dp3_run], "without the grasp map"),
+        (["--methods", "dp3", "--dp3-checkpoint", ours_run], "with the grasp map"),
+    ]
+    for extra, message in cases:
+        argv = ["--task", "push", "--grippers", "G0", "--episodes", "1", *extra]
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "benchmarks.sweep",
+                *map(str, argv),
+                "--out",
+                tmp_path / "x.csv",
+            ],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+        )
+        assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1
+        assert not list(tmp_path.iterdir())

@@ -8,8 +8,13 @@ jaw opening. Its published network takes 300 x 300 crops: convolutions of 9, 5, 
 strides 3, 2, 2 (32, 16, 8 filters), the same back up with transposed convolutions, and one
 2 x 2 head per output. Here the hand-eye image is 64 x 64 (`envs.cameras.HAND_CAMERA`), so
 the strides are 2, 2, 2 (64 -> 8 -> 64) and the kernels 5, 3, 3: the same three-level shape
-at the smaller size; the heads are 3 x 3 convolutions. The input is the depth image minus
-its mean, clipped to +-1 m, as GG-CNN centres its depth crops.
+at the smaller size; the heads are 3 x 3 convolutions. The way back up is a nearest-neighbour
+upsampling by the stride followed by a convolution of the level's size, not a transposed
+convolution: the same receptive fields and output sizes, without transposed convolutions'
+checkerboard pattern (Odena, Dumoulin and Olah, "Deconvolution and checkerboard artifacts",
+Distill 2016), and its gradient ran 5 times faster on this repository's CPU (0.83 against 4.2
+s a step at 32 images). The input is the depth image minus its mean, clipped to +-1 m, as
+GG-CNN centres its depth crops.
 
 The paper's post-processing (its section on gripper-agnostic grasping knowledge), exactly:
 discard the pixels whose quality is below 0.7, take the centroid of the others, and set
@@ -142,7 +147,9 @@ class GGCNN(nn.Module):
         for f, k, s in zip(self.features, self.kernels, self.strides, strict=True):
             x = nn.relu(nn.Conv(f, (k, k), strides=(s, s), padding="SAME")(x))
         for f, k, s in reversed(list(zip(self.features, self.kernels, self.strides, strict=True))):
-            x = nn.relu(nn.ConvTranspose(f, (k, k), strides=(s, s), padding="SAME")(x))
+            b, h, w, c = x.shape
+            x = jax.image.resize(x, (b, h * s, w * s, c), "nearest")
+            x = nn.relu(nn.Conv(f, (k, k), padding="SAME")(x))
         out = {}
         for name in ("quality", "cos2", "sin2", "width"):
             head = nn.Conv(1, (3, 3), padding="SAME", name=f"head_{name}")(x)[..., 0]

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import sys
 import time
 from pathlib import Path
@@ -161,6 +160,7 @@ def train_network(config, depth, labels, args, log_path: Path, progress=print):
     import optax
 
     from dpadapt_jax import ggcnn
+    from dpadapt_jax.files import append_json_line
 
     depth = jnp.asarray(depth)
     labels = {k: jnp.asarray(v) for k, v in labels.items()}
@@ -194,8 +194,7 @@ def train_network(config, depth, labels, args, log_path: Path, progress=print):
         done += count
         last = float(jnp.mean(losses))
         rec = {"step": done, "loss": last, "elapsed_s": round(time.perf_counter() - t0, 2)}
-        with open(log_path, "a") as f:
-            f.write(json.dumps(rec) + "\n")
+        append_json_line(log_path, rec)
         progress(f"  step {done}/{args.steps} loss {last:.5f} ({rec['elapsed_s']} s)")
     return params, {
         "steps": args.steps,
@@ -206,33 +205,12 @@ def train_network(config, depth, labels, args, log_path: Path, progress=print):
 
 def image_metrics(config, params, views) -> dict:
     """Found / on-target / median distance / angle error of the G*prob centroid on views."""
-    import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from dpadapt_jax import ggcnn
-
     depth, labels, info = views
-
-    @jax.jit
-    def per_view(depth, quality_label, cos_l, sin_l, centre, cam_pos, cam_xmat):
-        out = ggcnn.predict(config, params, depth)
-        _, centroid, found = ggcnn.grasp_map(out["quality"], config.threshold, config.radius_px)
-        point = ggcnn.pixel_to_world(config.camera, depth, centroid, cam_pos, cam_xmat)
-        dist = jnp.linalg.norm(point[:2] - centre[:2])
-        r, c = jnp.round(centroid).astype(jnp.int32)
-        pred = jnp.arctan2(out["sin2"][r, c], out["cos2"][r, c])
-        # the true angle nearest the centroid: the label pixel closest to it
-        rows, cols = jnp.meshgrid(
-            jnp.arange(depth.shape[0]), jnp.arange(depth.shape[1]), indexing="ij"
-        )
-        d2 = jnp.where(quality_label > 0, (rows - r) ** 2 + (cols - c) ** 2, 1 << 30)
-        flat = jnp.argmin(d2)
-        true = jnp.arctan2(sin_l.reshape(-1)[flat], cos_l.reshape(-1)[flat])
-        err2 = jnp.abs(jnp.angle(jnp.exp(1j * (pred - true))))  # on 2 theta
-        return found, dist, err2 / 2
-
-    found, dist, err = jax.vmap(per_view)(
+    found, dist, err = _metrics_program(config)(
+        params,
         jnp.asarray(depth),
         jnp.asarray(labels["quality"]),
         jnp.asarray(labels["cos2"]),
@@ -251,6 +229,34 @@ def image_metrics(config, params, views) -> dict:
         "median_distance_m": float(np.median(dist[found])) if found.any() else None,
         "median_angle_error_deg": float(np.degrees(np.median(err[found]))) if found.any() else None,
     }
+
+
+@functools.cache
+def _metrics_program(config):
+    """One compiled program per GG-CNN config (the weights are an argument), for every set."""
+    import jax
+    import jax.numpy as jnp
+
+    from dpadapt_jax import ggcnn
+
+    def per_view(params, depth, quality_label, cos_l, sin_l, centre, cam_pos, cam_xmat):
+        out = ggcnn.predict(config, params, depth)
+        _, centroid, found = ggcnn.grasp_map(out["quality"], config.threshold, config.radius_px)
+        point = ggcnn.pixel_to_world(config.camera, depth, centroid, cam_pos, cam_xmat)
+        dist = jnp.linalg.norm(point[:2] - centre[:2])
+        r, c = jnp.round(centroid).astype(jnp.int32)
+        pred = jnp.arctan2(out["sin2"][r, c], out["cos2"][r, c])
+        # the true angle nearest the centroid: the label pixel closest to it
+        rows, cols = jnp.meshgrid(
+            jnp.arange(depth.shape[0]), jnp.arange(depth.shape[1]), indexing="ij"
+        )
+        d2 = jnp.where(quality_label > 0, (rows - r) ** 2 + (cols - c) ** 2, 1 << 30)
+        flat = jnp.argmin(d2)
+        true = jnp.arctan2(sin_l.reshape(-1)[flat], cos_l.reshape(-1)[flat])
+        err2 = jnp.abs(jnp.angle(jnp.exp(1j * (pred - true))))  # on 2 theta
+        return found, dist, err2 / 2
+
+    return jax.jit(jax.vmap(per_view, in_axes=(None, 0, 0, 0, 0, 0, 0, 0)))
 
 
 def grasp_at_centroid(
@@ -337,7 +343,10 @@ def main(argv: list[str] | None = None) -> int:
     train_sets = [views_of(o, 0, args.views, i) for i, o in enumerate(sets["train"])]
     depth = np.concatenate([s[0] for s in train_sets])
     labels = {k: np.concatenate([s[1][k] for s in train_sets]) for k in train_sets[0][1]}
-    say(f"training on {depth.shape[0]} views ({labels['quality'].mean() * 100:.2f}% grasp pixels)")
+    say(
+        f"training on {depth.shape[0]} views ({labels['quality'].mean() * 100:.2f}% grasp "
+        "pixels); the first log line comes after the step compiles"
+    )
     params, record = train_network(config, depth, labels, args, log_path, say)
     del depth, labels, train_sets
 
@@ -351,6 +360,7 @@ def main(argv: list[str] | None = None) -> int:
             say(f"{name}: {results['images'][name]}")
         if args.episodes:
             t = time.perf_counter()
+            say(f"scripted grasps at the centroid, {obj}: compiling and running")
             per = grasp_at_centroid(
                 envs[obj], config, params, args.episodes, args.seed, args.max_steps, len(grippers)
             )

@@ -1,4 +1,5 @@
-"""Files on disk: atomic writes (`write_atomic`, `write_json`) and `portable_path`.
+"""Files on disk: atomic writes (`write_atomic`, `write_json`), log lines (`append_json_line`),
+`portable_path`, and the JSON round trip of frozen configs (`json_lists`, `tuple_fields`).
 
 An atomic write goes to a new file beside the target and is renamed over it, so a reader (or
 a crash) sees either the previous file or the whole new one, never part of one. The new file
@@ -62,6 +63,32 @@ def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2, **d
     ``dumps`` passes on to ``json.dumps`` (e.g. ``sort_keys=True``).
     """
     write_atomic(path, json.dumps(obj, indent=indent, **dumps) + "\n")
+
+
+def append_json_line(path: str | os.PathLike, record: Any) -> None:
+    """Append ``record`` as one JSON line to ``path`` (created if missing) with one write() on
+    an O_APPEND descriptor: concurrent readers never see half a line."""
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, (json.dumps(record) + "\n").encode())
+    finally:
+        os.close(fd)
+
+
+def json_lists(value: Any) -> Any:
+    """``value`` with every tuple, at any depth, a list (a frozen config's ``asdict`` made
+    JSON-ready)."""
+    if isinstance(value, dict):
+        return {k: json_lists(v) for k, v in value.items()}
+    if isinstance(value, tuple | list):
+        return [json_lists(v) for v in value]
+    return value
+
+
+def tuple_fields(data: Any) -> dict[str, Any]:
+    """The fields of a JSON object with each list value a tuple (one level: nested configs
+    are rebuilt by their own ``from_dict``)."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
 
 
 def portable_path(path: str | os.PathLike) -> str:

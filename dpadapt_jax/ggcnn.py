@@ -41,7 +41,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from envs.cameras import HAND_CAMERA, CameraSpec, pixel_directions
+from dpadapt_jax.files import json_lists, tuple_fields
+from envs.cameras import HAND_CAMERA, CameraSpec, camera_pose, pixel_directions, render_depth
 from envs.checks import check_range
 
 GGCNN_INPUT_PX = 300  # GG-CNN's published input size (pixels a side)
@@ -111,11 +112,8 @@ class GraspMapConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        out = dataclasses.asdict(self)
-        out["camera"] = {
-            k: list(v) if isinstance(v, tuple) else v for k, v in out["camera"].items()
-        }
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+        """JSON-ready (tuples become lists)."""
+        return json_lists(dataclasses.asdict(self))
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> GraspMapConfig:
@@ -126,9 +124,8 @@ class GraspMapConfig:
             raise ValueError(f"GraspMapConfig: unknown fields {unknown}; known: {sorted(names)}")
         try:
             if "camera" in data:
-                cam = {k: tuple(v) if isinstance(v, list) else v for k, v in data["camera"].items()}
-                data["camera"] = CameraSpec(**cam)
-            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+                data["camera"] = CameraSpec(**tuple_fields(data["camera"]))
+            return cls(**tuple_fields(data))
         except TypeError as err:
             raise ValueError(f"GraspMapConfig: {err}") from None
 
@@ -260,8 +257,6 @@ def predict(config: GraspMapConfig, params: Any, depth: jax.Array) -> dict[str, 
 def hand_view_map(config: GraspMapConfig, params: Any, m, d):
     """The hand-eye view of ``d`` and its G*prob: (depth [H, W], camera position [3], camera
     axes [3, 3], centroid [2], found []). ``d`` holds the kinematics."""
-    from envs.cameras import camera_pose, render_depth
-
     depth = render_depth(config.camera, m, d)
     cam_pos, cam_xmat = camera_pose(config.camera, m, d)
     quality = predict(config, params, depth)["quality"]

@@ -163,12 +163,11 @@ def policy_actor(
     # The cameras the policies read (each rendered once a decision, for every policy that
     # reads it); with any, the history keeps each step's MuJoCo positions beside its
     # observation, and a decision renders its To frames from them. A policy with a grasp map
-    # has frames of its own (they depend on its GG-CNN's weights).
-    def frame_key(j, vision):
-        return vision if vision.grasp_map is None else (vision, j)
-
+    # has frames of its own (they depend on its GG-CNN's weights): `_frame_key`.
     views = {
-        frame_key(j, c.vision): (j, c.vision) for j, c in enumerate(configs) if c.vision is not None
+        _frame_key(c.vision, j): (j, c.vision)
+        for j, c in enumerate(configs)
+        if c.vision is not None
     }
     visions = tuple(views)
 
@@ -264,10 +263,16 @@ def policy_actor(
 _RENDER_STREAM = 1 << 20
 
 
+def _frame_key(vision, j: int):
+    """Which rendered frames policy ``j`` reads: those of its vision config, shared by every
+    policy with that config, or, with a grasp map, its own."""
+    return vision if vision.grasp_map is None else (vision, j)
+
+
 def _scene_inputs(frames: dict, vision, j: int) -> dict:
     if vision is None:
         return {}
-    clouds, ok = frames[vision if vision.grasp_map is None else (vision, j)]
+    clouds, ok = frames[_frame_key(vision, j)]
     return {"clouds": clouds, "cloud_ok": ok}
 
 

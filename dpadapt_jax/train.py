@@ -34,7 +34,7 @@ from dpadapt_jax.bc import bc_loss
 from dpadapt_jax.config import PolicyConfig, TrainConfig
 from dpadapt_jax.data import Dataset, load_dataset, window_indices
 from dpadapt_jax.diffusion import cosine_schedule, ddpm_loss
-from dpadapt_jax.files import portable_path, write_atomic
+from dpadapt_jax.files import append_json_line, portable_path, write_atomic
 from dpadapt_jax.policy import (
     grasp_params,
     init_params,
@@ -239,15 +239,6 @@ def train_steps(
     return jax.lax.scan(body, state, None, length=n)
 
 
-def _append_line(path: Path, record: dict[str, Any]) -> None:
-    # One write() on an O_APPEND descriptor: concurrent readers never see half a line.
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-    try:
-        os.write(fd, (json.dumps(record) + "\n").encode())
-    finally:
-        os.close(fd)
-
-
 def _truncate_log(path: Path, last_step: int) -> None:
     """Keep the complete lines with step <= last_step (atomic rewrite)."""
     if not path.exists():
@@ -423,7 +414,7 @@ def train(
                 losses = jnp.concatenate(pending)
                 mean_loss = float(jnp.mean(losses))
                 now = time.perf_counter()
-                _append_line(
+                append_json_line(
                     log_path,
                     {
                         "step": done,

@@ -35,6 +35,7 @@ import numpy as np
 from mujoco import mjx
 
 from dpadapt_jax import pointcloud as pc
+from dpadapt_jax.files import json_lists, tuple_fields
 from dpadapt_jax.ggcnn import GraspMapConfig, hand_view_map, point_mask
 from envs.cameras import SCENE_CAMERA, CameraSpec, camera_pose, depth_to_points, render_depth
 from envs.checks import check_range
@@ -129,11 +130,9 @@ class VisionConfig:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (tuples become lists; no ``grasp_map`` key when there is none, so the
         configs of policies without one read as they always did)."""
-        out = _listify(dataclasses.asdict(self))
+        out = json_lists(dataclasses.asdict(self))
         if self.grasp_map is None:
             del out["grasp_map"]
-        else:
-            out["grasp_map"] = self.grasp_map.to_dict()
         return out
 
     @classmethod
@@ -146,26 +145,14 @@ class VisionConfig:
             raise ValueError(f"VisionConfig: unknown fields {unknown}; known: {sorted(names)}")
         try:
             if "camera" in data:
-                data["camera"] = CameraSpec(**_tuplify(data["camera"]))
+                data["camera"] = CameraSpec(**tuple_fields(data["camera"]))
             if "cloud" in data:
-                data["cloud"] = pc.PointCloudSpec(**_tuplify(data["cloud"]))
+                data["cloud"] = pc.PointCloudSpec(**tuple_fields(data["cloud"]))
             if data.get("grasp_map") is not None:
                 data["grasp_map"] = GraspMapConfig.from_dict(data["grasp_map"])
-            return cls(**_tuplify(data))
+            return cls(**tuple_fields(data))
         except TypeError as err:
             raise ValueError(f"VisionConfig: {err}") from None
-
-
-def _listify(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _listify(v) for k, v in value.items()}
-    if isinstance(value, tuple | list):
-        return [_listify(v) for v in value]
-    return value
-
-
-def _tuplify(data: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
 
 
 def dataset_scene(meta: Mapping[str, Any]):

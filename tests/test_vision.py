@@ -248,16 +248,8 @@ def test_camera_that_sees_nothing_is_refused(push_data):
     assert vision.check_dataset_view(SCENE_CAMERA.replace(width=12, height=10), data) > 0
 
 
-def test_sweep_refuses_a_checkpoint_of_the_other_kind(trained, tmp_path):
-    """dp3 rows need a point-cloud policy and dp rows a state one: one line, exit 2."""
-    _, run = trained
-    cases = [
-        (["--methods", "dp", "--checkpoint", run], "is a point-cloud policy"),
-        (
-            ["--methods", "dp3", "--dp3-checkpoint", REPO / "results/policies/push/diffusion"],
-            "is a state policy",
-        ),
-    ]
+def _assert_sweep_refuses(cases, tmp_path):
+    """Each (extra sweep arguments, message) exits 2 with that one-line message, writing nothing."""
     for extra, message in cases:
         argv = ["--task", "push", "--grippers", "G0", "--episodes", "1", *extra]
         proc = subprocess.run(
@@ -276,6 +268,19 @@ def test_sweep_refuses_a_checkpoint_of_the_other_kind(trained, tmp_path):
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1
         assert not list(tmp_path.iterdir())
+
+
+def test_sweep_refuses_a_checkpoint_of_the_other_kind(trained, tmp_path):
+    """dp3 rows need a point-cloud policy and dp rows a state one: one line, exit 2."""
+    _, run = trained
+    cases = [
+        (["--methods", "dp", "--checkpoint", run], "is a point-cloud policy"),
+        (
+            ["--methods", "dp3", "--dp3-checkpoint", REPO / "results/policies/push/diffusion"],
+            "is a state policy",
+        ),
+    ]
+    _assert_sweep_refuses(cases, tmp_path)
 
 
 def test_attach_states_reproduces_before_it_writes(push_data, tmp_path):
@@ -353,21 +358,4 @@ def test_sweep_refuses_a_policy_without_the_grasp_map(trained, ours_trained, tmp
         (["--methods", "ours", "--ours-checkpoint", dp3_run], "without the grasp map"),
         (["--methods", "dp3", "--dp3-checkpoint", ours_run], "with the grasp map"),
     ]
-    for extra, message in cases:
-        argv = ["--task", "push", "--grippers", "G0", "--episodes", "1", *extra]
-        proc = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "benchmarks.sweep",
-                *map(str, argv),
-                "--out",
-                tmp_path / "x.csv",
-            ],
-            capture_output=True,
-            text=True,
-            cwd=REPO,
-        )
-        assert proc.returncode == 2 and message in proc.stderr, proc.stderr
-        assert len(proc.stderr.strip().splitlines()) == 1
-        assert not list(tmp_path.iterdir())
+    _assert_sweep_refuses(cases, tmp_path)

@@ -6,6 +6,12 @@
 #   bash benchmarks/perf/grasp_gpu.sh case1 WORK OUT   # Table I case 1 with every paper row
 #   bash benchmarks/perf/grasp_gpu.sh case2 WORK OUT   # case 2 (the unseen banana)
 #   bash benchmarks/perf/grasp_gpu.sh case3 WORK OUT   # case 3 (Kuka, 22 cm platform)
+#   bash benchmarks/perf/grasp_gpu.sh all WORK OUT     # all five: ggcnn, train, then the
+#                                                      # three cases side by side on the card
+#
+# `all` runs past one call's 10 minutes; start it with benchmarks/perf/detached.sh:
+#   bash benchmarks/perf/detached.sh start /tmp/work bash benchmarks/perf/grasp_gpu.sh all /tmp/work /tmp/work/out
+#   bash benchmarks/perf/detached.sh wait /tmp/work 560 $OUT      # again, call after call
 #
 # WORK keeps what later parts read (on a warm device machine it survives between calls):
 # WORK/ggcnn (the GG-CNN), WORK/run_ours and WORK/ours (the exported policy). OUT gets what
@@ -17,6 +23,7 @@
 # BATCH (2048), EPISODES (100 per sweep cell), GRIPPERS1 (case 1/2 grippers, G0..G5),
 # DATA (results/datasets/pick_place_g0_states).
 set -euo pipefail
+export PYTHONUNBUFFERED=1
 part=$1 work=$2 out=$3
 VIEWS=${VIEWS:-16384} GG_STEPS=${GG_STEPS:-6000} GRASP_EPISODES=${GRASP_EPISODES:-100}
 TEST_VIEWS=${TEST_VIEWS:-512} STEPS=${STEPS:-18000} BATCH=${BATCH:-2048}
@@ -55,8 +62,27 @@ case "$part" in
     python -m benchmarks.sweep --task pick_place $scene --methods "$ROWS" \
       --ours-checkpoint "$OURS_POLICY" --episodes "$EPISODES" --out "$out/${part}_vision.csv"
     ;;
+  all)
+    self=${BASH_SOURCE[0]}
+    bash "$self" ggcnn "$work" "$out"
+    bash "$self" train "$work" "$out"
+    # The three sweeps share the card: each takes under a third of its memory, and their
+    # compiles (on the host's cores) overlap the others' episodes.
+    pids=()
+    for c in case1 case2 case3; do
+      XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.3} bash "$self" "$c" "$work" "$out" \
+        > "$out/$c.log" 2>&1 &
+      pids+=($!)
+    done
+    status=0
+    for i in 0 1 2; do
+      if wait "${pids[$i]}"; then echo "== case$((i + 1)) ok"; else status=1; echo "== case$((i + 1)) failed"; fi
+      tail -n 25 "$out/case$((i + 1)).log"
+    done
+    exit "$status"
+    ;;
   *)
-    echo "unknown part $part: ggcnn, train, case1, case2 or case3" >&2
+    echo "unknown part $part: ggcnn, train, case1, case2, case3 or all" >&2
     exit 2
     ;;
 esac

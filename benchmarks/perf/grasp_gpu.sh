@@ -66,18 +66,25 @@ case "$part" in
     self=${BASH_SOURCE[0]}
     bash "$self" ggcnn "$work" "$out"
     bash "$self" train "$work" "$out"
-    # The three sweeps share the card: each takes under a third of its memory, and their
-    # compiles (on the host's cores) overlap the others' episodes.
+    # The three sweeps share the card, each allocating as it goes, and their compiles (on
+    # the host's cores) overlap the others' episodes. A sweep that fails beside the others
+    # (out of memory, say) resumes alone afterwards from the cells it finished.
     pids=()
     for c in case1 case2 case3; do
-      XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.3} bash "$self" "$c" "$work" "$out" \
-        > "$out/$c.log" 2>&1 &
+      XLA_PYTHON_CLIENT_PREALLOCATE=false bash "$self" "$c" "$work" "$out" > "$out/$c.log" 2>&1 &
       pids+=($!)
     done
     status=0
     for i in 0 1 2; do
-      if wait "${pids[$i]}"; then echo "== case$((i + 1)) ok"; else status=1; echo "== case$((i + 1)) failed"; fi
-      tail -n 25 "$out/case$((i + 1)).log"
+      c=case$((i + 1))
+      if wait "${pids[$i]}"; then
+        echo "== $c ok"; tail -n 25 "$out/$c.log"
+      else
+        echo "== $c failed beside the others; its log ends:"; tail -n 5 "$out/$c.log"
+        echo "== $c again, alone"
+        bash "$self" "$c" "$work" "$out" > "$out/$c.alone.log" 2>&1 || status=1
+        tail -n 25 "$out/$c.alone.log"
+      fi
     done
     exit "$status"
     ;;

@@ -2,7 +2,7 @@
 
     python -m benchmarks.collect --task T --robot R --gripper G --episodes N --out DIR \
         [--seed S] [--keep-failures] [--tail N] [--batch-size B] [--option KEY=VALUE ...] \
-        [--no-progress]
+        [--no-progress] [--format npz|zarr]
 
 Runs N expert episodes as batches of one compiled program, keeps the successful ones (all
 with --keep-failures), each up to its deciding step or, with ``--tail N``, N steps past it
@@ -14,6 +14,10 @@ a field of the task's config (e.g. ``--option object=banana``, ``--option
 platform_h=0.22``). Every argument is checked before anything is compiled or written; a
 problem prints one line to stderr and exits with code 2. The last lines printed are
 ``success_rate=<float> episodes=<n>`` and one ``<outcome>=<count>`` per outcome.
+``--format zarr`` writes a Diffusion Policy zarr replay buffer instead (``--out NAME.zarr``:
+``data/obs``, ``data/action``, ``data/qpos``, ``data/qvel``, ``meta/episode_ends``, the meta as
+attributes; `dpadapt_jax.data.save_zarr`), which Diffusion Policy's code and
+``benchmarks.train --data`` both read.
 """
 
 from __future__ import annotations
@@ -60,7 +64,16 @@ def _parser() -> argparse.ArgumentParser:
         "--option", action="append", default=[], metavar="KEY=VALUE", help="task config field"
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument(
+        "--format",
+        default="npz",
+        help="npz (a dataset directory; default) or zarr (a Diffusion Policy replay buffer, "
+        "--out ending in .zarr; needs the zarr extra)",
+    )
     return parser
+
+
+FORMATS = ("npz", "zarr")
 
 
 def _parse_options(items: list[str]) -> dict:
@@ -89,7 +102,23 @@ def validate(args: argparse.Namespace):
         check_range("--batch-size", args.batch_size, 1, MAX_EPISODES, integer=True)
     config = make_config(args.task, **_parse_options(args.option))
     check_range("--tail", args.tail, 0, config.max_steps, integer=True)
-    check_output_dir("--out", Path(args.out), empty=True)
+    if args.format not in FORMATS:
+        raise ValueError(f"--format {args.format!r} is unknown; known: {', '.join(FORMATS)}")
+    if args.format == "zarr":
+        out = Path(args.out)
+        if out.suffix != ".zarr":
+            raise ValueError(f"--out {args.out!r}: a zarr replay buffer's name ends in .zarr")
+        if out.exists():
+            raise ValueError(f"--out {args.out!r} exists: a zarr dataset is written once")
+        check_output_dir("--out", out)
+        try:
+            import zarr  # noqa: F401
+        except ImportError:
+            raise ValueError(
+                '--format zarr needs the zarr package: pip install -e ".[zarr]"'
+            ) from None
+    else:
+        check_output_dir("--out", Path(args.out), empty=True)
     return config
 
 
@@ -119,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import jax
 
-    from dpadapt_jax.data import save_dataset
+    from dpadapt_jax.data import save_dataset, save_zarr
     from envs import GRIPPERS, load
     from envs.demonstrations import collect_demonstrations
     from envs.tasks.base import CONTROL_HZ
@@ -165,7 +194,8 @@ def main(argv: list[str] | None = None) -> int:
             "device": device,
             "batch_size": batch_size,
         }
-        save_dataset(
+        write = save_zarr if args.format == "zarr" else save_dataset
+        write(
             args.out,
             result.obs,
             result.action,

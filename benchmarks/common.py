@@ -126,6 +126,72 @@ def open_policy(
         raise ValueError(f"{name}: {err}") from None
 
 
+def find_factory(flag: str, target: str):
+    """The callable ``module:attribute`` that ``target`` names (a policy factory,
+    `dpadapt_jax.interface`); ValueError naming ``flag`` when it cannot be imported or is not
+    callable. Imports the module (which may import JAX) but starts no backend."""
+    import importlib
+
+    module, sep, attr = target.partition(":")
+    if not sep or not module or not attr:
+        raise ValueError(
+            f"{flag} {target!r}: expected MODULE:FACTORY, e.g. benchmarks.examples.linear:factory"
+        )
+    try:
+        found = importlib.import_module(module)
+    except Exception as err:  # ImportError, or whatever the module raised at import
+        raise ValueError(
+            f"{flag} {target!r}: module {module!r} cannot be imported ({type(err).__name__}: {err})"
+        ) from None
+    factory = found
+    for part in attr.split("."):
+        if not hasattr(factory, part):
+            raise ValueError(f"{flag} {target!r}: module {module!r} has no {attr!r}")
+        factory = getattr(factory, part)
+    if not callable(factory):
+        raise ValueError(
+            f"{flag} {target!r}: {attr!r} is {type(factory).__name__}, not a callable factory"
+        )
+    return factory
+
+
+def parse_policy_args(flag: str, items: list[str] | None) -> dict[str, str]:
+    """``KEY=VALUE`` strings -> a dict (the factory's keyword arguments, as strings)."""
+    out: dict[str, str] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.isidentifier():
+            raise ValueError(f"{flag} {item!r}: expected KEY=VALUE with KEY a Python identifier")
+        if key in out:
+            raise ValueError(f"{flag} gives {key!r} twice")
+        out[key] = value
+    return out
+
+
+def open_external(flag: str, target: str, kwargs: dict[str, str], task: str, obs_dim: int):
+    """A user's policy: ``factory(task, **kwargs)`` of ``target`` (`find_factory`), checked
+    with `dpadapt_jax.constrained.check_bundle` (one prediction traced, nothing compiled);
+    ValueError naming ``flag`` otherwise. Returns the `PolicyBundle`."""
+    from dpadapt_jax import constrained
+
+    factory = find_factory(flag, target)
+    try:
+        bundle = factory(task, **kwargs)
+    except Exception as err:  # the user's code: one line naming what it raised
+        text = " ".join(str(err).split())
+        raise ValueError(
+            f"{flag} {target!r}: the factory raised {type(err).__name__}: {text}"
+        ) from None
+    return constrained.check_bundle(bundle, obs_dim=obs_dim, what=f"{flag} {target!r}")
+
+
+def policy_label(target: str, kwargs: dict[str, str], bundle) -> str:
+    """The sweep's ``checkpoint`` column for a user's policy: what names it and its label."""
+    args = ",".join(f"{k}={v}" for k, v in sorted(kwargs.items()))
+    text = f"policy:{target}" + (f"({args})" if args else "")
+    return text + (f"@{bundle.label}" if bundle.label else "")
+
+
 def check_scene(task: str, robot: str, gripper: str) -> None:
     """ValueError naming --task, --robot or --gripper when it is unknown or they don't pair."""
     from envs import GRIPPERS, ROBOTS

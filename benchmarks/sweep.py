@@ -44,8 +44,12 @@ from benchmarks.common import (
     OneLineParser,
     check_output_file,
     fail,
+    find_factory,
     git_sha,
+    open_external,
     open_policy,
+    parse_policy_args,
+    policy_label,
 )
 from dpadapt_jax.files import write_json
 
@@ -120,6 +124,9 @@ class Spec:
     programs: str = "one"  # one compiled program for every method, or one per kind
     # (policy, (config, params, normalizer)) as validation read them (the runner reuses them)
     loaded: tuple = dataclasses.field(default=(), compare=False, repr=False)
+    # --policy: the checkpoint column of the user's policy that runs the state diffusion rows
+    # (`benchmarks.common.policy_label`); its bundle is in ``loaded``
+    external: str = ""
 
     def options(self) -> dict:
         """Task config overrides."""
@@ -192,6 +199,18 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--ours-checkpoint",
         help="point-cloud policy with the grasp map G*prob (default results/policies/TASK/ours)",
+    )
+    p.add_argument(
+        "--policy",
+        help="MODULE:FACTORY: your own policy runs the state diffusion rows (dp, dp_ap, ...) "
+        "instead of --checkpoint; FACTORY(task, **policy_args) returns a "
+        "dpadapt_jax.interface.PolicyBundle (README: bring your own policy)",
+    )
+    p.add_argument(
+        "--policy-arg",
+        action="append",
+        metavar="KEY=VALUE",
+        help="a keyword argument (a string) for --policy's factory; repeat for more",
     )
     p.add_argument(
         "--devices", type=int, help="devices to shard each batch over (default: all local)"
@@ -466,9 +485,23 @@ def check_arguments(args: argparse.Namespace) -> dict:
     make_config(v["task"], **overrides)  # validates platform_h and the rest
     obs_dim = ObsLayout.for_task(task_class(v["task"]).has_cup).obs_dim
 
+    policy_kwargs = parse_policy_args("--policy-arg", args.policy_arg)
+    if args.policy_arg and not args.policy:
+        raise ValueError("--policy-arg is given without --policy")
+    if args.policy:
+        if args.checkpoint:
+            raise ValueError(
+                "--policy and --checkpoint both name the policy of the state diffusion rows: "
+                "give one"
+            )
+        find_factory("--policy", args.policy)  # imports it; the factory runs in complete_spec
+        if "diffusion" not in {me.get_method(m).policy for m in methods}:
+            raise ValueError(
+                f"--policy runs the rows {', '.join(me.DIFFUSION_METHODS)}: --methods names none"
+            )
     checkpoints = []
     for policy in dict.fromkeys(me.get_method(m).policy for m in methods):
-        if policy == "oracle":
+        if policy == "oracle" or (policy == "diffusion" and args.policy):
             continue
         flag = me.POLICIES[policy].flag
         path = _checkpoint_path(args, v["task"], policy)
@@ -488,6 +521,8 @@ def check_arguments(args: argparse.Namespace) -> dict:
         "obs_dim": obs_dim,
         "checkpoints": tuple(checkpoints),
         "out": out,
+        "policy_kwargs": policy_kwargs,
+        "methods_all": v["methods"] == "all",
     }
 
 
@@ -507,11 +542,18 @@ def complete_spec(args: argparse.Namespace, found: dict) -> Spec:
         (policy, _check_policy(path, v["task"], policy, found["obs_dim"]))
         for policy, path in found["checkpoints"]
     )
+    methods, external = found["methods"], ""
+    if args.policy:
+        kwargs = found["policy_kwargs"]
+        bundle = open_external("--policy", args.policy, kwargs, v["task"], found["obs_dim"])
+        loaded = (("diffusion", (bundle.policy, bundle.params, bundle.normalizer)), *loaded)
+        external = policy_label(args.policy, kwargs, bundle)
+        methods = _rows_for_level(methods, bundle.policy, found["methods_all"], args.policy)
     batch = v["batch"]
     if batch is None:
         batch = DEFAULT_BATCH["cpu" if jax.default_backend() == "cpu" else "gpu"]
-    obj, grippers, methods, checkpoints, out = (
-        found[k] for k in ("object", "grippers", "methods", "checkpoints", "out")
+    obj, grippers, checkpoints, out = (
+        found[k] for k in ("object", "grippers", "checkpoints", "out")
     )
     spec = Spec(
         task=v["task"],
@@ -531,9 +573,41 @@ def complete_spec(args: argparse.Namespace, found: dict) -> Spec:
         devices=devices,
         programs=args.programs,
         loaded=loaded,
+        external=external,
     )
     _check_existing(spec)
     return spec
+
+
+def _rows_for_level(methods: tuple, policy, from_all: bool, target: str) -> tuple:
+    """The rows a user's policy can run: a level-1 policy (an actor) has no denoising
+    steps, so the rows that project or guide inside them are refused (``--methods all``
+    drops them)."""
+    from dpadapt_jax import methods as me
+
+    if policy.level != "act":
+        return methods
+    inside = [
+        m
+        for m in methods
+        if me.get_method(m).policy == "diffusion"
+        and (me.get_method(m).projection in ("last", "all") or me.get_method(m).guidance != "none")
+    ]
+    if from_all:
+        return tuple(m for m in methods if m not in inside)
+    if inside:
+        allowed = [
+            m
+            for m in me.DIFFUSION_METHODS
+            if m not in inside
+            and me.get_method(m).projection in ("none", "final")
+            and me.get_method(m).guidance == "none"
+        ]
+        raise ValueError(
+            f"--methods {','.join(inside)}: --policy {target!r} is a level-1 policy (an actor: "
+            f"no denoising steps to project or guide in); its rows are {', '.join(allowed)}"
+        )
+    return methods
 
 
 def _scene_platform(spec: Spec) -> float | None:
@@ -552,6 +626,8 @@ def checkpoint_labels(spec: Spec) -> dict[str, str]:
     labels = {"oracle": "expert"}
     for policy, path in spec.checkpoints:
         labels[policy] = f"{path.as_posix()}@{checkpoint.latest_step(path)}"
+    if spec.external:
+        labels["diffusion"] = spec.external
     return labels
 
 
@@ -649,9 +725,12 @@ class _Runner:
         self.mesh = sharding.batch_mesh(spec.devices) if spec.devices > 1 else None
         self.env = envs.load(spec.task, spec.robot, list(spec.grippers), **spec.options())
         read = dict(spec.loaded)  # what validation read, else read now
-        loaded = {}  # policy -> (config, params, normalizer)
-        for policy, path in spec.checkpoints:
-            config, params, normalizer = read.get(policy) or checkpoint.load_policy(path)
+        paths = dict(spec.checkpoints)
+        loaded = {}  # policy -> (config or interface.Policy, params, normalizer)
+        for policy in dict.fromkeys(self.kind(m) for m in spec.methods):
+            if policy == "oracle":
+                continue
+            config, params, normalizer = read.get(policy) or checkpoint.load_policy(paths[policy])
             loaded[policy] = (config, sharding.replicate(params, self.mesh), normalizer)
         with_oracle = "oracle" in {self.kind(m) for m in spec.methods}
         configs = [config for config, _, _ in loaded.values()]
@@ -712,7 +791,8 @@ class _Runner:
         if ddim_steps is None:  # the oracle's own program: no policy reads the switches
             switches = me.mixed_batch(names, 1, k_proj=0)
         else:
-            switches = me.mixed_batch(names, ddim_steps)
+            k_proj = min(me.DEFAULT_K_PROJ, ddim_steps)  # a policy of fewer DDIM steps
+            switches = me.mixed_batch(names, ddim_steps, k_proj=k_proj)
         switches = sharding.shard_batch(switches, self.mesh)
         sources = None
         if program.selecting:

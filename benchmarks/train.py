@@ -46,7 +46,12 @@ from envs.checks import check_range
 def _parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="benchmarks.train", description=__doc__.splitlines()[0])
     parser.add_argument("--task", required=True, help="task name; must match the dataset's")
-    parser.add_argument("--data", required=True, help="dataset directory (dataset.npz, meta.json)")
+    parser.add_argument(
+        "--data",
+        required=True,
+        help="dataset directory (dataset.npz, meta.json) or a Diffusion Policy zarr replay "
+        "buffer (NAME.zarr: data/obs, data/action, meta/episode_ends)",
+    )
     parser.add_argument("--out", required=True, help="run directory: checkpoints/ and log.jsonl")
     presets, kinds = ", ".join(cfg.PRESET_NAMES), ", ".join(cfg.POLICY_KINDS)
     parser.add_argument("--config", default="default", help=f"preset: {presets}")
@@ -156,6 +161,21 @@ def _configs(args: argparse.Namespace, obs_dim: int, action_dim: int, vision=Non
     return policy_config, cfg.train_config(args.config, **overrides)
 
 
+def zarr_defaults(task: str) -> dict:
+    """What a zarr replay buffer written elsewhere (no meta attributes) is taken to be: the
+    base configuration's demonstrations of ``task`` (said on stderr when used)."""
+    from envs.tasks.base import CONTROL_HZ
+
+    return {
+        "task": task,
+        "robot": "franka",
+        "gripper": "G0",
+        "seed": 0,
+        "control_hz": CONTROL_HZ,
+        "code_version": "unknown (zarr replay buffer)",
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -167,7 +187,13 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(
                 f"unknown --policy {args.policy!r}; known: {', '.join(cfg.POLICY_KINDS)}"
             )
-        dataset = load_dataset(args.data)
+        dataset = load_dataset(args.data, meta_defaults=zarr_defaults(args.task))
+        if dataset.assumed:
+            print(
+                f"benchmarks.train: {args.data} has no {', '.join(dataset.assumed)}: taking "
+                + ", ".join(f"{k}={dataset.meta[k]!r}" for k in dataset.assumed),
+                file=sys.stderr,
+            )
         if dataset.meta["task"] != args.task:
             raise ValueError(f"--task {args.task!r} but the dataset is of {dataset.meta['task']!r}")
         vision = _vision(args, dataset)
@@ -192,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
             progress=not args.no_progress,
             devices=args.devices,
             grasp=getattr(args, "grasp_weights", None),
+            meta_defaults=zarr_defaults(args.task),
         )
     except ValueError as err:  # an existing run in --out that does not match or is damaged
         _fail(f"benchmarks.train: error: --out {args.out!r}: {err}")

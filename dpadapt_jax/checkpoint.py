@@ -381,6 +381,58 @@ def load_policy(
     return policy_config, items["ema_params"], nz.from_dict(items["normalizer"])
 
 
+def save_policy(
+    dest: str | os.PathLike,
+    policy_config: PolicyConfig,
+    params: Any,
+    normalizer: nz.PolicyNormalizer,
+    *,
+    step: int,
+    dataset_info: dict[str, Any],
+    extra: dict[str, Any] | None = None,
+) -> None:
+    """Write an inference-only policy (what `export_policy` writes and `load_policy` reads)
+    from its parts: a policy that was not trained here (e.g. imported, `benchmarks.import_dp`).
+    ``dataset_info`` needs at least ``task``; ``extra`` goes into the meta item as it is.
+    ``dest`` must not hold a checkpoint yet (ValueError); ``params`` must have the shapes of
+    ``init_params(policy_config)`` (ValueError naming the first that differs)."""
+    if latest_step(dest) is not None:
+        raise ValueError(f"{str(dest)!r} already holds a checkpoint")
+    if "task" not in dataset_info:
+        raise ValueError("dataset_info needs the policy's 'task'")
+    target = jax.eval_shape(lambda: init_params(policy_config, jax.random.key(0)))
+    want = jax.tree_util.tree_flatten_with_path(target)[0]
+    got = jax.tree_util.tree_flatten_with_path(params)[0]
+    if [p for p, _ in want] != [p for p, _ in got]:
+        raise ValueError("params do not have the layers of the policy config's network")
+    for (path, w), (_, g) in zip(want, got, strict=True):
+        if tuple(np.shape(g)) != tuple(w.shape):
+            raise ValueError(
+                f"params{jax.tree_util.keystr(path)} has shape {np.shape(g)}, expected {w.shape}"
+            )
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "policy_config": policy_config.to_dict(),
+        "dataset": dict(dataset_info),
+        **(extra or {}),
+    }
+    params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params)
+    _write_policy(dest, step, params, normalizer, meta)
+
+
+def _write_policy(dest, step: int, params, normalizer: nz.PolicyNormalizer, meta: dict) -> None:
+    items = {
+        "ema_params": ocp.args.StandardSave(params),
+        "normalizer": ocp.args.StandardSave(nz.to_dict(normalizer)),
+        "meta": ocp.args.JsonSave(meta),
+    }
+    _save_step(dest, step, 1, items)
+    # Orbax's commit markers name the temporary folder it wrote to (a machine path); local
+    # checkpoints are complete without them (the step folder is renamed into place).
+    for marker in (checkpoint_dir(dest) / str(step)).rglob("commit_success.txt"):
+        marker.unlink()
+
+
 def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike) -> int:
     """Write the latest checkpoint of ``run_dir`` as an inference-only policy under ``dest``.
 
@@ -400,14 +452,5 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike) -> int:
     if "path" in dataset:
         dataset["path"] = portable_path(dataset["path"])
     meta = {**meta, "dataset": dataset, "exported_from_step": step}
-    items = {
-        "ema_params": ocp.args.StandardSave(ema_params),
-        "normalizer": ocp.args.StandardSave(nz.to_dict(normalizer)),
-        "meta": ocp.args.JsonSave(meta),
-    }
-    _save_step(dest, step, 1, items)
-    # Orbax's commit markers name the temporary folder it wrote to (a machine path); local
-    # checkpoints are complete without them (the step folder is renamed into place).
-    for marker in (checkpoint_dir(dest) / str(step)).rglob("commit_success.txt"):
-        marker.unlink()
+    _write_policy(dest, step, ema_params, normalizer, meta)
     return step

@@ -26,17 +26,27 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from dpadapt_jax import adaptation as ad
+from dpadapt_jax import interface, safety
 from dpadapt_jax import normalizer as nz
 from dpadapt_jax import projection as proj
-from dpadapt_jax import safety
 from dpadapt_jax.config import PolicyConfig
 from dpadapt_jax.diffusion import DDIMStep
+from dpadapt_jax.interface import Policy
 from dpadapt_jax.methods import MethodSwitch
-from dpadapt_jax.policy import executed_actions, observation_condition, sample_normalized_chunk
+from dpadapt_jax.policy import (
+    FlaxBC,
+    as_policy,
+    checked_chunk,
+    condition_of,
+    executed_actions,
+    sample_normalized_chunk,
+)
 from dpadapt_jax.safety import DISPLACEMENT_DIMS
+from envs.grippers import BASE_GRIPPER, get_gripper
 from envs.tasks.layout import ObsLayout
 
 
@@ -229,8 +239,27 @@ def _constraint_hook(config, normalizer, obs_now, context, switch, layout, setti
     return hook
 
 
+def _project_once(config, chunk, normalizer, obs_now, context, switch, layout, settings):
+    """A level-1 policy's chunk (data units) with its executed steps projected where the
+    switch's final step projects; (chunk, `InferenceStats`)."""
+
+    def project(chunk):
+        executed = executed_actions(config, chunk)
+        problem = context.safety_problem(executed, obs_now, normalizer, layout)
+        result = proj.project_chunk(problem, settings)
+        start = config.n_obs_steps - 1
+        rows = slice(start, start + config.n_action_steps)
+        chunk = chunk.at[rows, :DISPLACEMENT_DIMS].set(result.actions)
+        return chunk, InferenceStats.zeros().add_projection(result.stats)
+
+    def keep(chunk):
+        return chunk, InferenceStats.zeros()
+
+    return jax.lax.cond(switch.project_mask[-1], project, keep, chunk)
+
+
 def constrained_predict(
-    config: PolicyConfig,
+    config: PolicyConfig | Policy,
     params: Any,
     normalizer: nz.PolicyNormalizer,
     obs_history: jax.Array,
@@ -255,7 +284,12 @@ def constrained_predict(
     switch value still reuses the compiled program.
 
     Args:
-      config: the policy's config (``kind`` "diffusion" or "bc"; BC ignores the masks).
+      config: the policy: a shipped `PolicyConfig` (``kind`` "diffusion" or "bc") or any
+        `dpadapt_jax.interface.Policy`. A level-2 policy (a denoiser) runs every switch; a
+        level-1 one (an actor) is called once on the adapted history, and its executed steps
+        are projected once, as the final DDIM step is, where ``project_mask[-1]`` is set
+        (``dp_ap_posthoc``); its guide mask is ignored. The shipped BC is never projected
+        (its rows have no projection; a batched switch would evaluate the QP regardless).
       params: the network's parameters; normalizer: the policy's.
       obs_history: [To, Do] *measured* observations of the new robot, oldest first.
       key: PRNG key of the DDIM noise.
@@ -268,6 +302,7 @@ def constrained_predict(
     Returns:
       (actions [H, Da] in data units for the new robot, `InferenceStats`).
     """
+    config = policy = as_policy(config)
     expected = (config.n_obs_steps, config.obs_dim)
     if obs_history.shape != expected:
         raise ValueError(f"obs_history has shape {obs_history.shape}, expected {expected}")
@@ -285,17 +320,24 @@ def constrained_predict(
     obs_in, obs_clamps = jax.vmap(ad.adapt_observation, in_axes=(0, None, None, None, None))(
         obs_history, params_eff, context.grasped, context.rotation_on, layout
     )
-    obs_norm = nz.normalize(normalizer.obs, obs_in)
-    obs_cond = observation_condition(config, params, obs_norm, clouds, cloud_ok)
     obs_now = obs_history[-1]
 
-    if config.kind == "bc":
-        chunk_n = sample_normalized_chunk(config, params, obs_cond, key)
+    if isinstance(policy, FlaxBC):  # the shipped BC: no projection (its rows have none)
+        obs_cond = condition_of(policy, params, nz.normalize(normalizer.obs, obs_in))
+        chunk = nz.unnormalize(normalizer.action, policy.forward(params, obs_cond))
         state = InferenceStats.zeros()
+    elif policy.level == "act":
+        context_in = context.replace(adaptation=params_eff)
+        chunk = checked_chunk(policy, policy.chunk(params, normalizer, obs_in, key, context_in))
+        chunk, state = _project_once(
+            config, chunk, normalizer, obs_now, context, switch, layout, settings
+        )
     else:
+        obs_norm = nz.normalize(normalizer.obs, obs_in)
+        obs_cond = condition_of(policy, params, obs_norm, clouds, cloud_ok)
         hook = _constraint_hook(config, normalizer, obs_now, context, switch, layout, settings)
         chunk_n, state = sample_normalized_chunk(
-            config,
+            policy,
             params,
             obs_cond,
             key,
@@ -303,7 +345,7 @@ def constrained_predict(
             hook_mask=switch.project_mask | switch.guide_mask,
             hook_state=InferenceStats.zeros(),
         )
-    chunk = nz.unnormalize(normalizer.action, chunk_n)
+        chunk = nz.unnormalize(normalizer.action, checked_chunk(policy, chunk_n))
 
     executed = executed_actions(config, chunk)[:, :DISPLACEMENT_DIMS]
     final = context.safety_problem(executed_actions(config, chunk), obs_now, normalizer, layout)
@@ -322,3 +364,79 @@ def constrained_predict(
         final_penalty=slacks.penalty(),
     )
     return actions, stats
+
+
+def check_bundle(bundle: Any, *, obs_dim: int, what: str = "policy") -> interface.PolicyBundle:
+    """ValueError naming ``what`` unless ``bundle`` is a `PolicyBundle` whose policy fits a
+    task of ``obs_dim`` observations and, traced with ``jax.eval_shape`` through
+    `constrained_predict` (nothing is compiled or run), returns a
+    float32 chunk [H, Da]. Returns the bundle."""
+    if not isinstance(bundle, interface.PolicyBundle):
+        raise ValueError(
+            f"{what}: the factory returned {type(bundle).__name__}, not a PolicyBundle"
+        )
+    policy = bundle.policy
+    if not isinstance(policy, Policy) or getattr(policy, "level", None) not in interface.LEVELS:
+        raise ValueError(
+            f"{what}: bundle.policy is {type(policy).__name__}: allowed an ActPolicy, a "
+            "DenoisingPolicy or another Policy of level 'act' or 'denoise'"
+        )
+    if policy.obs_dim != obs_dim:
+        raise ValueError(
+            f"{what}: spec.obs_dim={policy.obs_dim} is out of range: the task's observations "
+            f"have {obs_dim} dims"
+        )
+    if policy.action_dim != ad.ACTION_DIM:
+        raise ValueError(
+            f"{what}: spec.action_dim={policy.action_dim} is out of range: allowed "
+            f"{ad.ACTION_DIM} (flange displacement, tilt increments, opening)"
+        )
+    norm = bundle.normalizer
+    if not isinstance(norm, nz.PolicyNormalizer):
+        raise ValueError(
+            f"{what}: bundle.normalizer is {type(norm).__name__}, not a PolicyNormalizer"
+        )
+    for part, dim in (("obs", obs_dim), ("action", ad.ACTION_DIM)):
+        for end in ("low", "high"):
+            shape = np.shape(getattr(getattr(norm, part), end))
+            if shape != (dim,):
+                raise ValueError(
+                    f"{what}: normalizer.{part}.{end} has shape {shape}, expected ({dim},)"
+                )
+    steps = policy.num_inference_steps
+    switch = MethodSwitch(
+        adapt=jnp.float32(1.0),
+        project_mask=jnp.zeros((steps,), bool).at[-1].set(True),
+        guide_mask=jnp.zeros((steps,), bool),
+        guide_scale=jnp.float32(1.0),
+    )
+    base = get_gripper(BASE_GRIPPER)
+    context = make_context(
+        ad.adaptation_params(
+            base, base, grasp_width_base=base.max_opening / 2, grasp_width_new=base.max_opening / 2
+        ),
+        fingertip_offset=base.fingertip_offset,
+        surface=safety.make_surface(table_z=0.0),
+    )
+    obs = jnp.zeros((policy.n_obs_steps, obs_dim), jnp.float32)
+    scene = {}
+    if policy.vision is not None:
+        v = policy.vision
+        scene = {
+            "clouds": jnp.zeros((policy.n_obs_steps, v.cloud.n_points, v.point_dim), jnp.float32),
+            "cloud_ok": jnp.ones((policy.n_obs_steps, v.cloud.n_points), bool),
+        }
+
+    def predict(params, normalizer):
+        return constrained_predict(
+            policy, params, normalizer, obs, jax.random.key(0), switch, context, **scene
+        )
+
+    try:
+        jax.eval_shape(predict, bundle.params, norm)
+    except Exception as e:  # the user's code: name it and what it raised, in one line
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise ValueError(
+            f"{what}: tracing one prediction failed: {type(e).__name__}: {first}"
+        ) from e
+    return bundle

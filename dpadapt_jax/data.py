@@ -15,6 +15,15 @@ A dataset is a directory holding
   A dataset without them trains state policies only. `attach_states` adds them to an
   existing dataset (``benchmarks.tools.attach_states`` reproduces the collection first).
 
+A dataset can also be a Diffusion Policy **zarr replay buffer** (a directory ending in
+``.zarr``: groups ``data`` with ``obs`` and ``action`` (and ``qpos``, ``qvel``) and ``meta``
+with ``episode_ends``, the layout of Diffusion Policy's ``ReplayBuffer``), so demonstrations
+move both ways between the two code bases: `save_zarr` writes one (zarr format 2, which
+Diffusion Policy's zarr 2 reads) with the meta as the root group's attributes, `load_dataset`
+reads either kind (the ``zarr`` extra: ``pip install -e ".[zarr]"``). A store written
+elsewhere may have no meta: ``meta_defaults`` then fills it, and its fingerprint is the
+sha256 of its arrays' bytes, as for a store written here (checked where one is recorded).
+
 Windows follow Diffusion Policy's ``SequenceSampler``: H consecutive steps of one episode,
 starting from -(To - 1) to L - H + (Ta - 1) within an episode of length L, with out-of-episode
 steps filled by repeating the edge step. Observations of a window are its first To steps.
@@ -35,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from dpadapt_jax.files import write_atomic, write_json
+from dpadapt_jax.files import file_sha256, write_atomic, write_json
 
 DATA_FILE = "dataset.npz"
 META_FILE = "meta.json"
@@ -43,6 +52,7 @@ STATES_FILE = "states.npz"
 STATE_KEYS = ("data/qpos", "data/qvel")
 REQUIRED_META = ("task", "robot", "gripper", "seed", "control_hz", "code_version")
 _KEYS = {"data/obs": np.float32, "data/action": np.float32, "meta/episode_ends": np.int64}
+ZARR_SUFFIX = ".zarr"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +66,8 @@ class Dataset:
     meta: Mapping[str, Any]
     qpos: np.ndarray | None = None
     qvel: np.ndarray | None = None
+    # meta keys a zarr store lacked, taken from `load_dataset`'s meta_defaults
+    assumed: tuple[str, ...] = ()
 
     @property
     def has_states(self) -> bool:
@@ -122,6 +134,19 @@ def _write_states(directory: Path, qpos, qvel, steps: int) -> str:
     return _sha256(directory / STATES_FILE)
 
 
+def _checked(obs, action, episode_ends, meta, qpos, qvel):
+    """The arrays as numpy, checked (`_check_arrays`), with the meta's required keys."""
+    obs, action = np.asarray(obs), np.asarray(action)
+    episode_ends = np.asarray(episode_ends)
+    _check_arrays(obs, action, episode_ends)
+    if (qpos is None) != (qvel is None):
+        raise ValueError("qpos and qvel go together: give both or neither")
+    missing = [k for k in REQUIRED_META if k not in meta]
+    if missing:
+        raise ValueError(f"meta lacks required keys {missing}")
+    return obs, action, episode_ends
+
+
 def save_dataset(
     directory: str | os.PathLike,
     obs: np.ndarray,
@@ -138,14 +163,7 @@ def save_dataset(
     pins the content hashes of ``dataset.npz`` and, with ``qpos`` and ``qvel``, of
     ``states.npz``.
     """
-    obs, action = np.asarray(obs), np.asarray(action)
-    episode_ends = np.asarray(episode_ends)
-    _check_arrays(obs, action, episode_ends)
-    if (qpos is None) != (qvel is None):
-        raise ValueError("qpos and qvel go together: give both or neither")
-    missing = [k for k in REQUIRED_META if k not in meta]
-    if missing:
-        raise ValueError(f"meta lacks required keys {missing}")
+    obs, action, episode_ends = _checked(obs, action, episode_ends, meta, qpos, qvel)
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     data_path = directory / DATA_FILE
@@ -177,16 +195,17 @@ def attach_states(directory: str | os.PathLike, qpos: np.ndarray, qvel: np.ndarr
 
 
 def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    return file_sha256(path)
 
 
-def load_dataset(directory: str | os.PathLike) -> Dataset:
-    """Read and validate a dataset; any problem is a ``ValueError`` that names it."""
+def load_dataset(
+    directory: str | os.PathLike, meta_defaults: Mapping[str, Any] | None = None
+) -> Dataset:
+    """Read and validate a dataset (a directory of ``dataset.npz`` and ``meta.json``, or a
+    ``.zarr`` replay buffer: `load_zarr`); any problem is a ``ValueError`` that names it."""
     directory = Path(directory)
+    if directory.suffix == ZARR_SUFFIX:
+        return load_zarr(directory, meta_defaults)
     if directory.exists() and not directory.is_dir():
         raise ValueError(f"dataset directory {str(directory)!r} is a file, not a directory")
     if not directory.is_dir():
@@ -250,6 +269,147 @@ def _load_states(directory: Path, sha: str, steps: int) -> tuple[np.ndarray, np.
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
     return qpos, qvel
+
+
+def _zarr():
+    try:
+        import zarr
+    except ImportError:
+        raise ValueError('zarr datasets need the zarr package: pip install -e ".[zarr]"') from None
+    return zarr
+
+
+def arrays_sha256(*arrays: np.ndarray) -> str:
+    """sha256 of the arrays' dtypes, shapes and bytes (a zarr store's fingerprint)."""
+    digest = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        digest.update(f"{a.dtype.str}{a.shape}".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
+
+
+def save_zarr(
+    path: str | os.PathLike,
+    obs: np.ndarray,
+    action: np.ndarray,
+    episode_ends: np.ndarray,
+    meta: Mapping[str, Any],
+    qpos: np.ndarray | None = None,
+    qvel: np.ndarray | None = None,
+) -> Path:
+    """Write a Diffusion Policy replay buffer at ``path`` (ending in ``.zarr``, not existing
+    yet); the arrays as `save_dataset`'s, the meta (with ``num_steps``, ``num_episodes`` and
+    ``dataset_sha256``, `arrays_sha256` of obs, action and episode ends) as the root group's
+    attributes. Written under a temporary name and renamed into place: a crash leaves no
+    half store at ``path``."""
+    import shutil
+    import tempfile
+
+    zarr = _zarr()
+    path = Path(path)
+    if path.suffix != ZARR_SUFFIX:
+        raise ValueError(f"{str(path)!r}: a zarr replay buffer's name ends in {ZARR_SUFFIX}")
+    if path.exists():
+        raise ValueError(f"{str(path)!r} exists: a zarr dataset is written once")
+    obs, action, episode_ends = _checked(obs, action, episode_ends, meta, qpos, qvel)
+    if qpos is not None:
+        qpos, qvel = np.asarray(qpos), np.asarray(qvel)
+        _check_states(qpos, qvel, obs.shape[0])
+    full_meta = {
+        **{k: v for k, v in meta.items() if k not in ("states_sha256", "dataset_sha256")},
+        "num_steps": int(obs.shape[0]),
+        "num_episodes": int(episode_ends.size),
+        "dataset_sha256": arrays_sha256(obs, action, episode_ends),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        try:
+            root = zarr.open_group(str(tmp), mode="w", zarr_format=2)
+        except TypeError:  # zarr 2: format 2 is the only one
+            root = zarr.open_group(str(tmp), mode="w")
+        data, meta_group = root.create_group("data"), root.create_group("meta")
+        arrays = {"obs": obs, "action": action}
+        if qpos is not None:
+            arrays.update(qpos=qpos, qvel=qvel)
+        for name, value in arrays.items():
+            _put(data, name, value)
+        _put(meta_group, "episode_ends", episode_ends)
+        root.attrs.update(json.loads(json.dumps(full_meta)))
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def _put(group, name: str, value: np.ndarray) -> None:
+    """An array in a zarr group (zarr 3's ``create_array``, zarr 2's ``array``)."""
+    if hasattr(group, "create_array"):
+        group.create_array(name, data=value)
+    else:
+        group.array(name, value)
+
+
+def load_zarr(path: str | os.PathLike, meta_defaults: Mapping[str, Any] | None = None) -> Dataset:
+    """Read and validate a zarr replay buffer (`save_zarr`'s layout, or Diffusion Policy's:
+    ``data/obs``, ``data/action``, ``meta/episode_ends``); meta from the root attributes,
+    missing keys from ``meta_defaults``; any problem is a ValueError that names it."""
+    zarr = _zarr()
+    path = Path(path)
+    if not path.is_dir():
+        raise ValueError(f"zarr dataset {str(path)!r} does not exist or is not a directory")
+    try:
+        root = zarr.open_group(str(path), mode="r")
+    except Exception as err:  # zarr raises several types for a non-store
+        raise ValueError(
+            f"{str(path)!r} is not a zarr store ({type(err).__name__}: {err})"
+        ) from None
+
+    def read(key):
+        try:
+            return np.asarray(root[key][...])
+        except KeyError:
+            raise ValueError(f"zarr dataset {str(path)!r} lacks {key}") from None
+
+    obs, action = read("data/obs"), read("data/action")
+    ends = read("meta/episode_ends")
+    if ends.dtype != np.int64 and np.issubdtype(ends.dtype, np.integer):
+        ends = ends.astype(np.int64)  # Diffusion Policy writes int64; other writers may not
+    for key, arr in (("data/obs", obs), ("data/action", action)):
+        if arr.dtype != np.float32 and np.issubdtype(arr.dtype, np.floating):
+            raise ValueError(f"{str(path)!r}: {key} has dtype {arr.dtype}, expected float32")
+    try:
+        _check_arrays(obs, action, ends)
+    except ValueError as err:
+        raise ValueError(f"{str(path)!r}: {err}") from None
+    attrs = dict(root.attrs)
+    meta = {**dict(meta_defaults or {}), **attrs}
+    missing = [k for k in REQUIRED_META if k not in meta]
+    if missing:
+        raise ValueError(
+            f"zarr dataset {str(path)!r} has no {missing} in its attributes (give them as "
+            "the root group's attributes, or the command's defaults)"
+        )
+    sha = arrays_sha256(obs, action, ends)
+    if "dataset_sha256" in attrs and attrs["dataset_sha256"] != sha:
+        raise ValueError(f"{str(path)!r}: its arrays do not match its dataset_sha256 (corrupt?)")
+    for key, value in (("num_steps", obs.shape[0]), ("num_episodes", ends.size)):
+        if key in attrs and attrs[key] != value:
+            raise ValueError(
+                f"{str(path)!r}: attribute {key}={attrs[key]} but the arrays hold {value}"
+            )
+    meta.update(dataset_sha256=sha, num_steps=int(obs.shape[0]), num_episodes=int(ends.size))
+    qpos = qvel = None
+    if "qpos" in root["data"] or "qvel" in root["data"]:
+        qpos, qvel = read("data/qpos"), read("data/qvel")
+        try:
+            _check_states(qpos, qvel, obs.shape[0])
+        except ValueError as err:
+            raise ValueError(f"{str(path)!r}: {err}") from None
+    assumed = tuple(sorted(k for k in REQUIRED_META if k not in attrs))
+    return Dataset(obs, action, ends, meta, qpos=qpos, qvel=qvel, assumed=assumed)
 
 
 def window_indices(

@@ -101,3 +101,14 @@ def portable_path(path: str | os.PathLike) -> str:
         return path.relative_to(Path.cwd()).as_posix()
     except ValueError:
         return Path(*path.parts[-2:]).as_posix()
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The sha256 (hex) of a file's bytes, read in 1 MiB blocks."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

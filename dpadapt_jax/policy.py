@@ -1,5 +1,10 @@
 """The policy: observation history -> action chunk, owning the network and the normalizer.
 
+The shipped networks are two instances of the benchmark's policy interface
+(`dpadapt_jax.interface`): `FlaxDiffusion` (level 2, a denoiser: ConditionalUnet1D, with
+DP3's encoder for a point-cloud policy) and `FlaxBC` (level 1, an actor: one MLP pass).
+`as_policy` turns a `PolicyConfig` into its instance; the functions below take either.
+
 ``predict_action`` is pure and traceable: jit it with the config (and hook) static, e.g.
 ``jax.jit(predict_action, static_argnums=0, static_argnames="hook")``, and vmap it over
 (obs_history, key) and, if batched, context: ``jax.vmap(f, in_axes=(None, None, None, 0, 0))``.
@@ -7,13 +12,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from typing import Any
+from typing import Any, ClassVar
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from dpadapt_jax import interface
 from dpadapt_jax import normalizer as nz
 from dpadapt_jax.bc import BCMLP
 from dpadapt_jax.config import PolicyConfig
@@ -116,7 +123,7 @@ def observation_condition(
 
 
 def sample_normalized_chunk(
-    config: PolicyConfig,
+    config: PolicyConfig | interface.Policy,
     params: Any,
     obs_cond: jax.Array,
     key: jax.Array,
@@ -126,34 +133,36 @@ def sample_normalized_chunk(
     context: Any = None,
     hook_state: Any = None,
 ) -> jax.Array | tuple[jax.Array, Any]:
-    """Normalized chunk [H, Da] for the global condition [obs_cond_dim]
-    (`observation_condition`: for a state policy the normalized, flattened history).
+    """Normalized chunk [H, Da] of a level-2 policy (a denoiser) for the global condition
+    ``obs_cond`` (`observation_condition`: for a state policy the normalized, flattened
+    history); the shipped BC (`FlaxBC`) runs its one forward pass.
 
     Diffusion: K DDIM steps from noise drawn from ``key`` (hook contract in
     ``dpadapt_jax.diffusion``; the hook sees normalized chunks, so a hook that needs data
     units should carry the normalizer in ``context``). With ``hook_state`` given the hook is
     stateful and ``(chunk, hook_state)`` is returned. BC: one forward pass; a hook is an error.
     """
-    model = make_model(config)
-    params = network_params(config, params)
-    if config.kind == "bc":
+    policy = as_policy(config)
+    if isinstance(policy, FlaxBC):
         if hook is not None or hook_mask is not None or hook_state is not None:
             raise ValueError("the bc policy has no denoising steps: hook must be None")
-        return model.apply(params, obs_cond[None])[0]
+        return policy.forward(params, obs_cond)
+    if policy.level != "denoise":
+        raise ValueError(f"policy {policy.name!r} is level {policy.level!r}: it has no denoiser")
     key_init, key_steps = jax.random.split(key)
-    x_init = jax.random.normal(key_init, (config.horizon, config.action_dim), jnp.float32)
+    x_init = jax.random.normal(key_init, (policy.horizon, policy.action_dim), jnp.float32)
 
     def eps_fn(x, t):
-        return model.apply(params, x[None], t, obs_cond[None])[0]
+        return policy.eps(params, x, t, obs_cond)
 
     return ddim_sample(
         eps_fn,
-        cosine_schedule(config.num_train_timesteps),
+        cosine_schedule(policy.num_train_timesteps),
         x_init,
         key_steps,
-        num_inference_steps=config.num_inference_steps,
-        eta=config.ddim_eta,
-        clip_sample=config.clip_sample,
+        num_inference_steps=policy.num_inference_steps,
+        eta=policy.ddim_eta,
+        clip_sample=policy.clip_sample,
         hook=hook,
         hook_mask=hook_mask,
         context=context,
@@ -162,7 +171,7 @@ def sample_normalized_chunk(
 
 
 def predict_action(
-    config: PolicyConfig,
+    config: PolicyConfig | interface.Policy,
     params: Any,
     normalizer: nz.PolicyNormalizer,
     obs_history: jax.Array,
@@ -175,16 +184,51 @@ def predict_action(
     cloud_ok: jax.Array | None = None,
 ) -> jax.Array:
     """Action chunk [H, Da] in data units for obs_history [To, Do] in data units (and, for a
-    point-cloud policy, the frames' clouds [To, N, C] and ok [To, N])."""
-    expected = (config.n_obs_steps, config.obs_dim)
+    point-cloud policy, the frames' clouds [To, N, C] and ok [To, N]); no adaptation, no
+    projection (`dpadapt_jax.constrained.constrained_predict` adds them). A level-1 policy
+    is called with ``context`` as its episode context and takes no hook."""
+    policy = as_policy(config)
+    expected = (policy.n_obs_steps, policy.obs_dim)
     if obs_history.shape != expected:
         raise ValueError(f"obs_history has shape {obs_history.shape}, expected {expected}")
+    if policy.level == "act" and not isinstance(policy, FlaxBC):
+        if hook is not None or hook_mask is not None:
+            raise ValueError(f"policy {policy.name!r} is level 'act': it takes no hook")
+        return checked_chunk(policy, policy.chunk(params, normalizer, obs_history, key, context))
     obs_norm = nz.normalize(normalizer.obs, obs_history)
-    obs_cond = observation_condition(config, params, obs_norm, clouds, cloud_ok)
+    obs_cond = condition_of(policy, params, obs_norm, clouds, cloud_ok)
     chunk = sample_normalized_chunk(
-        config, params, obs_cond, key, hook=hook, hook_mask=hook_mask, context=context
+        policy, params, obs_cond, key, hook=hook, hook_mask=hook_mask, context=context
     )
     return nz.unnormalize(normalizer.action, chunk)
+
+
+def condition_of(
+    policy: interface.Policy,
+    params: Any,
+    obs_norm: jax.Array,
+    clouds: jax.Array | None = None,
+    cloud_ok: jax.Array | None = None,
+) -> jax.Array:
+    """The global condition of normalized observations [To, Do] for ``policy`` (the scene
+    it is given when its spec has a vision config)."""
+    if policy.vision is not None and (clouds is None or cloud_ok is None):
+        raise ValueError(f"policy {policy.name!r} sees point clouds: it needs clouds and cloud_ok")
+    scene = None if policy.vision is None else {"clouds": clouds, "cloud_ok": cloud_ok}
+    return policy.condition(params, obs_norm, scene)
+
+
+def checked_chunk(policy: interface.Policy, chunk: Any) -> jax.Array:
+    """``chunk`` if it is a float32 array [H, Da]; else a ValueError naming the policy (at
+    trace time: shapes and dtypes are static)."""
+    expected = (policy.horizon, policy.action_dim)
+    shape, dtype = getattr(chunk, "shape", None), getattr(chunk, "dtype", None)
+    if shape != expected or dtype != jnp.float32:
+        raise ValueError(
+            f"policy {policy.name!r} returned a chunk of shape {shape} and dtype {dtype}: "
+            f"expected float32 {expected} (H = horizon, Da = action_dim)"
+        )
+    return chunk
 
 
 def executed_actions(config: PolicyConfig, chunk: jax.Array) -> jax.Array:
@@ -194,3 +238,74 @@ def executed_actions(config: PolicyConfig, chunk: jax.Array) -> jax.Array:
     """
     start = config.n_obs_steps - 1
     return chunk[..., start : start + config.n_action_steps, :]
+
+
+# --- the shipped networks as instances of the policy interface ---------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class FlaxDiffusion(interface.Policy):
+    """The shipped diffusion policy (level 2): ConditionalUnet1D's eps_theta and, with
+    ``config.vision``, DP3's encoder (and the grasp map) as its condition."""
+
+    config: PolicyConfig
+    level: ClassVar[str] = "denoise"
+
+    @property
+    def spec(self) -> PolicyConfig:
+        return self.config
+
+    @property
+    def name(self) -> str:
+        return "dp3" if self.config.vision is not None else "diffusion"
+
+    def condition(self, params, obs_norm, scene):
+        if scene is None:
+            return observation_condition(self.config, params, obs_norm)
+        return observation_condition(
+            self.config, params, obs_norm, scene["clouds"], scene["cloud_ok"]
+        )
+
+    def eps(self, params, x, t, cond):
+        model = make_model(self.config)
+        return model.apply(network_params(self.config, params), x[None], t, cond[None])[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class FlaxBC(interface.Policy):
+    """The shipped behaviour-cloning MLP (level 1): normalized history -> chunk in one pass."""
+
+    config: PolicyConfig
+    level: ClassVar[str] = "act"
+
+    @property
+    def spec(self) -> PolicyConfig:
+        return self.config
+
+    @property
+    def name(self) -> str:
+        return "bc"
+
+    def condition(self, params, obs_norm, scene):
+        return observation_condition(self.config, params, obs_norm)
+
+    def forward(self, params, obs_cond):
+        """The normalized chunk [H, Da] of the normalized, flattened history."""
+        model = make_model(self.config)
+        return model.apply(network_params(self.config, params), obs_cond[None])[0]
+
+    def chunk(self, params, normalizer, obs_history, key, context):
+        obs_cond = self.condition(params, nz.normalize(normalizer.obs, obs_history), None)
+        return nz.unnormalize(normalizer.action, self.forward(params, obs_cond))
+
+
+def as_policy(config: PolicyConfig | interface.Policy) -> interface.Policy:
+    """The `interface.Policy` of a shipped config (`FlaxDiffusion` or `FlaxBC`); a policy
+    is returned as it is."""
+    if isinstance(config, interface.Policy):
+        return config
+    if isinstance(config, PolicyConfig):
+        return FlaxBC(config) if config.kind == "bc" else FlaxDiffusion(config)
+    raise ValueError(
+        f"policy is {type(config).__name__}: allowed a PolicyConfig or an interface.Policy"
+    )

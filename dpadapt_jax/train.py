@@ -317,8 +317,12 @@ def train(
     progress: bool = True,
     devices: int = 1,
     grasp: Any = None,
+    meta_defaults: dict | None = None,
 ) -> TrainState:
     """Train until ``steps`` updates (default ``total_steps``), resuming from ``out_dir``.
+
+    ``dataset_dir`` is a dataset directory or a zarr replay buffer (`dpadapt_jax.data`; a
+    store without meta takes ``meta_defaults``).
 
     Everything is validated before anything is compiled or written: the dataset, its
     dimensions against ``policy_config``, ``steps`` <= ``total_steps``, and (when ``out_dir``
@@ -337,7 +341,7 @@ def train(
         raise ValueError(
             f"batch_size={train_config.batch_size} does not divide over devices={devices}"
         )
-    dataset = load_dataset(dataset_dir)
+    dataset = load_dataset(dataset_dir, meta_defaults)
     for name, have in (("obs_dim", dataset.obs_dim), ("action_dim", dataset.action_dim)):
         if getattr(policy_config, name) != have:
             raise ValueError(

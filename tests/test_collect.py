@@ -173,3 +173,29 @@ def test_collect_prints_the_summary_last(tmp_path, capsys):
     assert json.loads((out / "meta.json").read_text())["success_rate"] == pytest.approx(
         rate, abs=1e-4
     )
+
+
+def test_collect_writes_a_zarr_replay_buffer_of_the_same_demonstrations(collected, tmp_path):
+    pytest.importorskip("zarr")
+    out, code = collected
+    assert code == 0
+    store = tmp_path / "push_g0.zarr"
+    assert run_main([*_argv(store, **{"--seed": 7}), "--format", "zarr"]) == 0
+    npz, zarr_ds = load_dataset(out), load_dataset(store)
+    for name in ("obs", "action", "episode_ends", "qpos", "qvel"):
+        np.testing.assert_array_equal(getattr(zarr_ds, name), getattr(npz, name))
+    assert zarr_ds.meta["task"] == "push" and zarr_ds.meta["seed"] == 7 and zarr_ds.assumed == ()
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"--format": "hdf5"}, "--format 'hdf5' is unknown; known: npz, zarr"),
+        ({"--format": "zarr"}, "a zarr replay buffer's name ends in .zarr"),
+    ],
+)
+def test_bad_formats_exit_2(changes, message, tmp_path, capsys):
+    assert run_main(_argv(tmp_path / "out", **changes)) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert not (tmp_path / "out").exists()

@@ -529,8 +529,17 @@ class Bench:
 # --- parts ------------------------------------------------------------------------------------
 
 
-def _timing(fn, args, repeats: int) -> dict:
-    timing, out = time_compiled(fn, args, repeats)
+def progress_printer(label: str):
+    """A `time_compiled` progress callback: ``[HH:MM:SS] label: line`` on stderr, flushed."""
+
+    def say(line: str) -> None:
+        print(f"[{time.strftime('%H:%M:%S')}] {label}: {line}", file=sys.stderr, flush=True)
+
+    return say
+
+
+def _timing(fn, args, repeats: int, label: str = "") -> dict:
+    timing, out = time_compiled(fn, args, repeats, progress_printer(label) if label else None)
     steady = timing["steady_median_s"]
     return dict(
         first_call_s=timing["first_call_s"],
@@ -554,7 +563,8 @@ def _physics_run(bench: Bench, env, batch: int, steps: int) -> dict:
         jnp.zeros((batch, steps, ACTION_SIZE), jnp.float32),
         jnp.zeros((batch,), bool),
     )
-    timing, out = _timing(run, args, bench.plan.repeats)
+    label = f"physics {len(env.grippers)} grippers B={batch}"
+    timing, out = _timing(run, args, bench.plan.repeats, label)
     env_steps = batch * steps / timing["steady_s"]
     return dict(
         compile_s=timing["compile_s"],
@@ -658,7 +668,7 @@ def part_loop(bench: Bench, record: dict) -> None:
     for batch in plan.batches:
         args = bench.loop_args(batch)
         configs = args[2]
-        timing, out = _timing(run, args, plan.repeats)
+        timing, out = _timing(run, args, plan.repeats, f"loop B={batch}")
         row = record["per_batch"].setdefault(str(batch), {})
         row.update(
             {
@@ -680,7 +690,7 @@ def part_loop(bench: Bench, record: dict) -> None:
         for name in ("dp", METHOD):
             switch = bench.switch(name)
             args = (params, normalizer, history, keys, 0, switch, contexts, zeros, zeros)
-            t, _ = _timing(batched, args, plan.repeats)
+            t, _ = _timing(batched, args, plan.repeats, f"chunk {name} B={batch}")
             compile_s = t["compile_s"] if compile_s is None else compile_s
             per_chunk[name] = t["steady_s"]
         row["predict_compile_s"] = compile_s
@@ -798,7 +808,7 @@ def part_replay(bench: Bench, record: dict) -> None:
             run = make_scripted_rollout(solver_env, steps)
             for name, use in (("replay", True), ("expert6", False)):
                 args = (resets, configs, actions, jnp.full((batch,), use))
-                timing, out = _timing(run, args, plan.repeats)
+                timing, out = _timing(run, args, plan.repeats, f"{name}{suffix} B={batch}")
                 row[f"{name}_physics{suffix}_steady_s"] = timing["steady_s"]
                 row[f"{name}_physics{suffix}_env_steps_per_s"] = batch * steps / timing["steady_s"]
                 row[f"{name}{suffix}_outcomes"] = oc.count(np.asarray(out.outcome))
@@ -892,12 +902,18 @@ def part_sequential(bench: Bench, record: dict) -> None:
         return dict(wall_s=wall, policy_s=t_policy, physics_s=t_physics)
 
     # Compile the single-observation policy before timing.
+    say = progress_printer("sequential")
+    say("compiling the single-episode policy ...")
     tc = time.perf_counter()
     hist0 = jnp.zeros((to, config.obs_dim), jnp.float32)
     zero = jnp.float32(0)
     np.asarray(single(params, normalizer, hist0, keys[0], 0, switch, context, zero, zero))
     compile_s = time.perf_counter() - tc
-    runs = [episode(e) for e in range(plan.sequential_episodes)]
+    say(f"compiled in {compile_s:.1f} s")
+    runs = []
+    for e in range(plan.sequential_episodes):
+        runs.append(episode(e))
+        say(f"episode {e + 1}/{plan.sequential_episodes}: {runs[-1]['wall_s']:.1f} s")
     wall = sum(r["wall_s"] for r in runs)
     n = len(runs)
     record["sequential"] = dict(

@@ -17,23 +17,29 @@ def compile_timed(jitted, args) -> tuple:
     return compiled, time.perf_counter() - t0
 
 
-def time_compiled(compiled, args, repeats: int):
+def time_compiled(compiled, args, repeats: int, progress=None):
     """(first call and steady-state timings of ``compiled(*args)``, its last output).
 
     The timings: ``first_call_s`` (includes compiling when ``compiled`` is only jitted),
     ``steady_median_s`` and ``steady_min_s`` over ``repeats`` further calls, ``repeats``.
+    ``progress(line)``, if given, hears when the first call starts and ends and each timed
+    repeat, so a run stopped during a long compile still says where it was.
     """
     import jax
     import numpy as np
 
+    say = progress or (lambda line: None)
+    say("first call (compiles if not yet compiled) ...")
     t0 = time.perf_counter()
     out = jax.block_until_ready(compiled(*args))
     first_s = time.perf_counter() - t0
+    say(f"first call done in {first_s:.1f} s")
     times = []
-    for _ in range(repeats):
+    for k in range(repeats):
         t0 = time.perf_counter()
         out = jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
+        say(f"repeat {k + 1}/{repeats}: {times[-1]:.3f} s")
     return dict(
         first_call_s=first_s,
         steady_median_s=float(np.median(times)),

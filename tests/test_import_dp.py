@@ -1,17 +1,16 @@
 """benchmarks.export_dp and benchmarks.import_dp: a shipped policy out to Diffusion Policy's
-format and back is the same policy (its weights to float32 rounding, its sweep cell exactly),
+format and back is the same policy (its weights to float32 rounding, its chunks to 1e-5; its
+sweep cell exactly: tests/test_same_cells.py),
 through .npz everywhere and through torch's .ckpt where torch is installed; bad input is one
 line and exit 2 with nothing written."""
 
-import csv
 from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
-from conftest import run_main
 
-from benchmarks import export_dp, import_dp, report
+from benchmarks import export_dp, import_dp
 from dpadapt_jax import constrained
 from dpadapt_jax import methods as me
 from dpadapt_jax.checkpoint import load_policy
@@ -43,7 +42,7 @@ def assert_same_policy(path):
     return config, params, normalizer, params2, normalizer2
 
 
-def test_npz_round_trip_is_the_same_policy_and_the_same_sweep_cell(smoke, tmp_path):
+def test_npz_round_trip_is_the_same_policy(tmp_path):
     _, back = round_trip(tmp_path, ".npz")
     config, params, normalizer, params2, normalizer2 = assert_same_policy(back)
     from test_interface import LAYOUT, g1_context, history
@@ -57,16 +56,6 @@ def test_npz_round_trip_is_the_same_policy_and_the_same_sweep_cell(smoke, tmp_pa
         for p, n in ((params, normalizer), (params2, normalizer2))
     ]
     np.testing.assert_allclose(chunks[1], chunks[0], atol=1e-5)
-    out = tmp_path / "imported.csv"
-    argv = ["--config", "smoke", "--grippers", "G1", "--methods", "dp_ap", "--quiet"]
-    assert run_main([*argv, "--checkpoint", str(back), "--out", str(out)]) == 0
-    with open(out, newline="") as f:
-        (got,) = list(csv.DictReader(f))
-    with open(smoke, newline="") as f:
-        (want,) = [r for r in csv.DictReader(f) if r["method"] == "dp_ap" and r["gripper"] == "G1"]
-    same = ("episodes", "successes", *report.OUTCOME_FIELDS, "qp_max_violation")
-    assert {k: got[k] for k in same} == {k: want[k] for k in same}
-    assert got["checkpoint"] == f"{back.as_posix()}@0"
 
 
 def test_torch_checkpoint_round_trip(tmp_path):

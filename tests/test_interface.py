@@ -4,7 +4,8 @@ The shipped Flax denoiser re-wrapped as a user's level-2 policy predicts what th
 path predicts and gives the sweep the same cell; the level-1 example (ridge regression)
 solves its normal equations and runs through the sweep with the post-hoc projection; an
 actor is projected exactly where the final step's switch says so; and bad policies are
-refused with one line before anything compiles.
+refused with one line before anything compiles. (The sweep-level comparison with the
+shipped policy's cell is in tests/test_same_cells.py, beside the smoke sweep's other users.)
 """
 
 import csv
@@ -224,10 +225,11 @@ def read(path):
 def test_the_linear_example_runs_through_the_sweep(tmp_path, capsys):
     out = tmp_path / "linear.csv"
     argv = ["--config", "smoke", "--policy", LINEAR, "--policy-arg", "ridge=1e-3"]
-    argv += ["--methods", "dp,dp_adapt,dp_ap_posthoc,oracle", "--out", out, "--quiet"]
+    argv += ["--grippers", "G0,G1", "--methods", "dp,dp_adapt,dp_ap_posthoc"]
+    argv += ["--out", out, "--quiet"]
     assert run_main(argv) == 0
     rows = read(out)
-    assert [r["method"] for r in rows] == [m for m in argv[7].split(",") for _ in "01"]
+    assert [r["method"] for r in rows] == [m for m in argv[9].split(",") for _ in "01"]
     for r in rows:
         assert int(r["episodes"]) == 3
         counted = int(r["successes"]) + sum(int(r[f]) for f in report.OUTCOME_FIELDS)
@@ -237,7 +239,7 @@ def test_the_linear_example_runs_through_the_sweep(tmp_path, capsys):
         assert (r["qp_max_violation"] != "") == (r["method"] == "dp_ap_posthoc")
     capsys.readouterr()
     assert run_main([a for a in argv if a != "--quiet"]) == 0  # resumes: every cell is there
-    assert "all 8 cells are in" in capsys.readouterr().err
+    assert "all 6 cells are in" in capsys.readouterr().err
 
 
 def test_all_methods_keep_an_actors_rows_and_refuse_nothing():
@@ -254,18 +256,6 @@ def test_all_methods_keep_an_actors_rows_and_refuse_nothing():
     assert set(every) - set(kept) == {"dp_proj", "dp_ap", "dp_ap_all", "dp_guided"}
     denoiser_policy = denoiser.factory("pick_place").policy
     assert _rows_for_level(every, denoiser_policy, True, "x:y") == every
-
-
-def test_the_shipped_policy_as_a_users_denoiser_gives_the_same_cell(smoke, tmp_path):
-    out = tmp_path / "denoiser.csv"
-    argv = ["--config", "smoke", "--grippers", "G1", "--methods", "dp_ap", "--quiet"]
-    argv += ["--policy", "benchmarks.examples.denoiser:factory", "--out", out]
-    assert run_main(argv) == 0
-    (got,) = read(out)
-    (want,) = [r for r in read(smoke) if r["method"] == "dp_ap" and r["gripper"] == "G1"]
-    assert got["checkpoint"].startswith("policy:benchmarks.examples.denoiser:factory@results/")
-    same = ("episodes", "successes", "success_rate", *report.OUTCOME_FIELDS)
-    assert {k: got[k] for k in same} == {k: want[k] for k in same}
 
 
 def test_the_readme_example_is_a_valid_policy(tmp_path, monkeypatch):

@@ -73,6 +73,37 @@ class _ConfigMixin:
             raise ValueError(f"{cls.__name__}: {err}") from None
 
 
+def check_chunk_fields(obj, prefix: str = "") -> None:
+    """ValueError unless ``obj``'s obs_dim, action_dim, n_obs_steps, n_action_steps >= 1
+    and horizon >= n_obs_steps - 1 + n_action_steps (a PolicyConfig's or a
+    `dpadapt_jax.interface.PolicySpec`'s; ``prefix`` goes before the names)."""
+    for name in ("obs_dim", "action_dim", "n_obs_steps", "n_action_steps"):
+        check_range(prefix + name, getattr(obj, name), 1, None, integer=True)
+    check_range(
+        prefix + "horizon",
+        obj.horizon,
+        obj.n_obs_steps - 1 + obj.n_action_steps,
+        None,
+        integer=True,
+        rule="horizon >= n_obs_steps - 1 + n_action_steps",
+    )
+
+
+def check_sampler_fields(obj, prefix: str = "") -> None:
+    """ValueError unless ``obj``'s num_train_timesteps >= 2, 1 <= num_inference_steps <=
+    num_train_timesteps and ddim_eta in [0, 1]."""
+    check_range(prefix + "num_train_timesteps", obj.num_train_timesteps, 2, None, integer=True)
+    check_range(
+        prefix + "num_inference_steps",
+        obj.num_inference_steps,
+        1,
+        obj.num_train_timesteps,
+        integer=True,
+        rule="at most num_train_timesteps",
+    )
+    check_range(prefix + "ddim_eta", obj.ddim_eta, 0.0, 1.0)
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class PolicyConfig(_ConfigMixin):
     """The policy: network architecture, chunk shapes and the diffusion process.
@@ -105,18 +136,7 @@ class PolicyConfig(_ConfigMixin):
     def __post_init__(self):
         if self.kind not in POLICY_KINDS:
             _fail("kind", self.kind, f"one of {POLICY_KINDS}")
-        check_range("obs_dim", self.obs_dim, 1, None, integer=True)
-        check_range("action_dim", self.action_dim, 1, None, integer=True)
-        check_range("n_obs_steps", self.n_obs_steps, 1, None, integer=True)
-        check_range("n_action_steps", self.n_action_steps, 1, None, integer=True)
-        check_range(
-            "horizon",
-            self.horizon,
-            self.n_obs_steps - 1 + self.n_action_steps,
-            None,
-            integer=True,
-            rule="horizon >= n_obs_steps - 1 + n_action_steps",
-        )
+        check_chunk_fields(self)
         _check_dims("down_dims", self.down_dims, 1)
         # Each level but the last halves the horizon.
         factor = 2 ** (len(self.down_dims) - 1)
@@ -132,16 +152,7 @@ class PolicyConfig(_ConfigMixin):
         check_range("step_embed_dim", self.step_embed_dim, 4, None, integer=True)
         if self.step_embed_dim % 2:
             _fail("step_embed_dim", self.step_embed_dim, "an even integer >= 4 (sin and cos)")
-        check_range("num_train_timesteps", self.num_train_timesteps, 2, None, integer=True)
-        check_range(
-            "num_inference_steps",
-            self.num_inference_steps,
-            1,
-            self.num_train_timesteps,
-            integer=True,
-            rule="at most num_train_timesteps",
-        )
-        check_range("ddim_eta", self.ddim_eta, 0.0, 1.0)
+        check_sampler_fields(self)
         if not isinstance(self.clip_sample, bool):
             _fail("clip_sample", self.clip_sample, "True or False")
         _check_dims("bc_hidden_dims", self.bc_hidden_dims, 1)

@@ -322,16 +322,15 @@ def constrained_predict(
     )
     obs_now = obs_history[-1]
 
-    if isinstance(policy, FlaxBC):  # the shipped BC: no projection (its rows have none)
-        obs_cond = condition_of(policy, params, nz.normalize(normalizer.obs, obs_in))
-        chunk = nz.unnormalize(normalizer.action, policy.forward(params, obs_cond))
-        state = InferenceStats.zeros()
-    elif policy.level == "act":
+    if policy.level == "act":
         context_in = context.replace(adaptation=params_eff)
         chunk = checked_chunk(policy, policy.chunk(params, normalizer, obs_in, key, context_in))
-        chunk, state = _project_once(
-            config, chunk, normalizer, obs_now, context, switch, layout, settings
-        )
+        if isinstance(policy, FlaxBC):  # the shipped BC: no projection (its rows have none)
+            state = InferenceStats.zeros()
+        else:
+            chunk, state = _project_once(
+                config, chunk, normalizer, obs_now, context, switch, layout, settings
+            )
     else:
         obs_norm = nz.normalize(normalizer.obs, obs_in)
         obs_cond = condition_of(policy, params, obs_norm, clouds, cloud_ok)

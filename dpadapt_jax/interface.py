@@ -48,8 +48,7 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any, ClassVar
 
-from dpadapt_jax.config import VisionConfig
-from envs.checks import check_range
+from dpadapt_jax.config import VisionConfig, check_chunk_fields, check_sampler_fields
 
 LEVELS = ("act", "denoise")
 
@@ -80,25 +79,8 @@ class PolicySpec:
     vision: VisionConfig | None = None
 
     def __post_init__(self):
-        for name in ("obs_dim", "action_dim", "n_obs_steps", "n_action_steps"):
-            check_range(f"spec.{name}", getattr(self, name), 1, None, integer=True)
-        check_range(
-            "spec.horizon",
-            self.horizon,
-            self.n_obs_steps - 1 + self.n_action_steps,
-            None,
-            integer=True,
-            rule="horizon >= n_obs_steps - 1 + n_action_steps",
-        )
-        check_range("spec.num_train_timesteps", self.num_train_timesteps, 2, None, integer=True)
-        check_range(
-            "spec.num_inference_steps",
-            self.num_inference_steps,
-            1,
-            self.num_train_timesteps,
-            integer=True,
-        )
-        check_range("spec.ddim_eta", self.ddim_eta, 0.0, 1.0)
+        check_chunk_fields(self, "spec.")
+        check_sampler_fields(self, "spec.")
         if self.vision is not None and not isinstance(self.vision, VisionConfig):
             raise ValueError(f"spec.vision={self.vision!r}: allowed None or a VisionConfig")
 

@@ -244,20 +244,15 @@ def executed_actions(config: PolicyConfig, chunk: jax.Array) -> jax.Array:
 
 
 @dataclasses.dataclass(frozen=True)
-class FlaxDiffusion(interface.Policy):
-    """The shipped diffusion policy (level 2): ConditionalUnet1D's eps_theta and, with
-    ``config.vision``, DP3's encoder (and the grasp map) as its condition."""
+class _ShippedPolicy(interface.Policy):
+    """What the shipped networks share: their `PolicyConfig` is their spec, and their
+    condition is `observation_condition` (DP3's encoder where the config sees clouds)."""
 
     config: PolicyConfig
-    level: ClassVar[str] = "denoise"
 
     @property
     def spec(self) -> PolicyConfig:
         return self.config
-
-    @property
-    def name(self) -> str:
-        return "dp3" if self.config.vision is not None else "diffusion"
 
     def condition(self, params, obs_norm, scene):
         if scene is None:
@@ -266,28 +261,32 @@ class FlaxDiffusion(interface.Policy):
             self.config, params, obs_norm, scene["clouds"], scene["cloud_ok"]
         )
 
+
+@dataclasses.dataclass(frozen=True)
+class FlaxDiffusion(_ShippedPolicy):
+    """The shipped diffusion policy (level 2): ConditionalUnet1D's eps_theta and, with
+    ``config.vision``, DP3's encoder (and the grasp map) as its condition."""
+
+    level: ClassVar[str] = "denoise"
+
+    @property
+    def name(self) -> str:
+        return "dp3" if self.config.vision is not None else "diffusion"
+
     def eps(self, params, x, t, cond):
         model = make_model(self.config)
         return model.apply(network_params(self.config, params), x[None], t, cond[None])[0]
 
 
 @dataclasses.dataclass(frozen=True)
-class FlaxBC(interface.Policy):
+class FlaxBC(_ShippedPolicy):
     """The shipped behaviour-cloning MLP (level 1): normalized history -> chunk in one pass."""
 
-    config: PolicyConfig
     level: ClassVar[str] = "act"
-
-    @property
-    def spec(self) -> PolicyConfig:
-        return self.config
 
     @property
     def name(self) -> str:
         return "bc"
-
-    def condition(self, params, obs_norm, scene):
-        return observation_condition(self.config, params, obs_norm)
 
     def forward(self, params, obs_cond):
         """The normalized chunk [H, Da] of the normalized, flattened history."""

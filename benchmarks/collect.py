@@ -23,7 +23,6 @@ attributes; `dpadapt_jax.data.save_zarr`), which Diffusion Policy's code and
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -34,6 +33,7 @@ from benchmarks.common import (
     OneLineParser,
     check_output_dir,
     check_scene,
+    parse_task_options,
 )
 from benchmarks.common import fail as _fail
 
@@ -76,20 +76,6 @@ def _parser() -> argparse.ArgumentParser:
 FORMATS = ("npz", "zarr")
 
 
-def _parse_options(items: list[str]) -> dict:
-    options = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--option {item!r} must look like KEY=VALUE")
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
-        options[key] = tuple(value) if isinstance(value, list) else value
-    return options
-
-
 def validate(args: argparse.Namespace):
     """Checks every argument without compiling anything; returns the task config."""
     from envs.checks import check_range
@@ -100,7 +86,7 @@ def validate(args: argparse.Namespace):
     check_range("--seed", args.seed, 0, MAX_SEED, integer=True)
     if args.batch_size is not None:
         check_range("--batch-size", args.batch_size, 1, MAX_EPISODES, integer=True)
-    config = make_config(args.task, **_parse_options(args.option))
+    config = make_config(args.task, **parse_task_options("--option", args.option))
     check_range("--tail", args.tail, 0, config.max_steps, integer=True)
     if args.format not in FORMATS:
         raise ValueError(f"--format {args.format!r} is unknown; known: {', '.join(FORMATS)}")

@@ -8,6 +8,7 @@ Writing files atomically is `dpadapt_jax.files`; checking a number's range,
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -190,6 +191,24 @@ def policy_label(target: str, kwargs: dict[str, str], bundle) -> str:
     args = ",".join(f"{k}={v}" for k, v in sorted(kwargs.items()))
     text = f"policy:{target}" + (f"({args})" if args else "")
     return text + (f"@{bundle.label}" if bundle.label else "")
+
+
+def parse_task_options(flag: str, items: list[str] | None) -> dict:
+    """``KEY=VALUE`` strings -> task config overrides: each VALUE read as JSON where it is
+    JSON (numbers, true/false, lists as tuples), else as the string itself."""
+    options: dict = {}
+    for item in items or []:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{flag} {item!r} must look like KEY=VALUE")
+        if key in options:
+            raise ValueError(f"{flag} gives {key!r} twice")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        options[key] = tuple(value) if isinstance(value, list) else value
+    return options
 
 
 def check_scene(task: str, robot: str, gripper: str) -> None:

@@ -49,6 +49,7 @@ from benchmarks.common import (
     open_external,
     open_policy,
     parse_policy_args,
+    parse_task_options,
     policy_label,
 )
 from dpadapt_jax.files import write_json
@@ -127,11 +128,13 @@ class Spec:
     # --policy: the checkpoint column of the user's policy that runs the state diffusion rows
     # (`benchmarks.common.policy_label`); its bundle is in ``loaded``
     external: str = ""
+    # --option: the other task config fields given, as sorted (field, value) pairs
+    extra_options: tuple = ()
 
     def options(self) -> dict:
         """Task config overrides."""
         given = {name: getattr(self, name) for name in OPTION_FIELDS}
-        return task_options(self.task, self.object, **given)
+        return {**task_options(self.task, self.object, **given), **dict(self.extra_options)}
 
     def settings(self) -> dict:
         """The full task config the cells are run with (kept beside the CSV: `settings_path`)."""
@@ -171,6 +174,13 @@ def _parser() -> argparse.ArgumentParser:
         "--pad-contact",
         help="box (the pads meet the table and platform; default) or edge (a capsule along "
         "each pad's lower edge does: fewer contacts)",
+    )
+    p.add_argument(
+        "--option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="any other field of the task's config (VALUE as JSON where it is), e.g. "
+        "servo=cubic or, for pour, object_yaw=1.5708; repeat for more",
     )
     p.add_argument("--grippers", help=f"comma list of catalogue ids ({', '.join(GRIPPERS)})")
     p.add_argument(
@@ -420,13 +430,12 @@ def check_arguments(args: argparse.Namespace) -> dict:
     if v["platform_h"] is not None and "platform_h" not in fields:
         raise ValueError(f"--platform-h: {v['task']} has no platform (no platform_h option)")
     if v["start_pose"] is not None:
-        from envs.tasks.base import START_POSES
-
+        known = task_class(v["task"]).start_poses
         if "start_pose" not in fields:
             raise ValueError(f"--start-pose: {v['task']} has no start_pose option")
-        if v["start_pose"] not in START_POSES:
+        if v["start_pose"] not in known:
             raise ValueError(
-                f"--start-pose {v['start_pose']!r} is unknown; known: {', '.join(START_POSES)}"
+                f"--start-pose {v['start_pose']!r} is unknown; known: {', '.join(known)}"
             )
 
     if v["pad_contact"] is not None and v["pad_contact"] not in PAD_CONTACTS:
@@ -482,7 +491,12 @@ def check_arguments(args: argparse.Namespace) -> dict:
     from envs.tasks.layout import ObsLayout
 
     overrides = task_options(v["task"], obj, **{name: v[name] for name in OPTION_FIELDS})
-    make_config(v["task"], **overrides)  # validates platform_h and the rest
+    extra = parse_task_options("--option", args.option)
+    for key in extra:
+        if key in OPTION_FIELDS or key == "object":
+            flag = "--" + key.replace("_", "-")
+            raise ValueError(f"--option {key}: give it as {flag}")
+    make_config(v["task"], **overrides, **extra)  # validates platform_h and the rest
     obs_dim = ObsLayout.for_task(task_class(v["task"]).has_cup).obs_dim
 
     policy_kwargs = parse_policy_args("--policy-arg", args.policy_arg)
@@ -523,6 +537,7 @@ def check_arguments(args: argparse.Namespace) -> dict:
         "out": out,
         "policy_kwargs": policy_kwargs,
         "methods_all": v["methods"] == "all",
+        "extra_options": tuple(sorted(extra.items())),
     }
 
 
@@ -574,6 +589,7 @@ def complete_spec(args: argparse.Namespace, found: dict) -> Spec:
         programs=args.programs,
         loaded=loaded,
         external=external,
+        extra_options=found["extra_options"],
     )
     _check_existing(spec)
     return spec

@@ -7,6 +7,7 @@ test_tasks.py.
 
 import math
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -67,6 +68,33 @@ def test_push_expert_succeeds(push_env, push_run):
     for b in range(PUSH_B):
         advance = push_run.final.obs[b, OBS_OBJECT_POS][0] - obs[b, 0, OBS_OBJECT_POS][0]
         assert float(advance) >= 0.12
+
+
+def test_push_from_above_grasps_then_pushes_on_both_lengths():
+    """``start_pose="tcp"``: G0 and the 11 cm longer G1 start with their TCPs at one spot,
+    jaws open; the expert descends to each one's grasp, closes and pushes (one program)."""
+    env = envs.load("push", gripper=["G0", "G1"], start_pose="tcp", max_steps=56)
+    run = make_scripted_rollout(env)
+    out = run(
+        episode_keys(0, 0, 2),
+        jnp.arange(2, dtype=jnp.int32),
+        jnp.zeros((2, 56, 7)),
+        jnp.zeros(2, bool),
+    )
+    assert [oc.OUTCOMES[int(o)] for o in out.outcome] == ["success", "success"]
+    obs0 = np.asarray(out.trace["obs_before"][:, 0])
+    tcp0 = obs0[:, OBS_FLANGE_Z] - np.array([envs.GRIPPERS[g].tcp_offset for g in ("G0", "G1")])
+    np.testing.assert_allclose(tcp0[0], tcp0[1], atol=2e-3)  # one start height
+    assert np.all(obs0[:, OBS_WIDTH] > 0.07)  # open
+    assert bool(np.all(np.asarray(out.final.metrics.gripped)))
+    assert float(np.max(out.final.metrics.max_surface_force)) < 1.0
+
+
+def test_push_from_above_needs_the_steps():
+    with pytest.raises(ValueError, match="max_steps=40 is too short for start_pose='joint'"):
+        push.default_config().replace(start_pose="joint")
+    with pytest.raises(ValueError, match="start_pose='home' is unknown: allowed grasped, tcp"):
+        push.default_config().replace(start_pose="home", max_steps=60)
 
 
 @pytest.fixture(scope="module")
@@ -132,3 +160,14 @@ def test_push_and_pour_configs_validate():
     with pytest.raises(ValueError, match="cup_xy"):
         pour.default_config().replace(cup_xy=(1.0, 0.0))
     assert pour.default_config() is not pour.default_config()
+
+
+def test_the_pot_turns_by_object_yaw():
+    """``object_yaw`` turns the sampled pot about z, the noise around it unchanged."""
+    key = jax.random.PRNGKey(3)
+    plain = envs.load("pour")
+    turned = envs.load("pour", object_yaw=math.pi / 2)
+    (p0, y0), (p1, y1) = plain.sample_object(key), turned.sample_object(key)
+    np.testing.assert_allclose(p0, p1)
+    assert float(y1 - y0) == pytest.approx(math.pi / 2, abs=1e-6)
+    assert abs(float(y0)) <= plain.config.yaw_noise

@@ -146,6 +146,9 @@ def test_other_settings_on_an_existing_output_are_refused(smoke, capsys):
     assert run_main(["--config", "smoke", "--out", smoke, "--pad-contact", "edge"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "pad_contact='box', not 'edge'" in err
+    assert run_main(["--config", "smoke", "--out", smoke, "--option", "servo=cubic"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "servo='hold', not 'cubic'" in err
     assert smoke.read_bytes() == before
 
 
@@ -187,9 +190,25 @@ BAD_INPUT = {
     "not a csv": (["--out", "{tmp}/out.txt"], "ending in .csv"),
     "platform on push": (["--task", "push", "--platform-h", "0.1"], "push has no platform"),
     "unknown start pose": (["--start-pose", "home"], "--start-pose 'home' is unknown; known: tcp"),
-    "start pose on push": (["--task", "push", "--start-pose", "tcp"], "push has no start_pose"),
+    "start pose on push": (
+        ["--task", "push", "--start-pose", "home"],
+        "--start-pose 'home' is unknown; known: grasped, tcp, joint",
+    ),
+    "push from above too short": (
+        ["--task", "push", "--start-pose", "tcp"],
+        "max_steps=16 is too short for start_pose='tcp'",
+    ),
     "unknown pad contact": (["--pad-contact", "disc"], "--pad-contact 'disc' is unknown; known:"),
     "unknown config": (["--config", "huge"], "unknown --config 'huge'"),
+    "unknown option": (["--option", "colour=red"], "unknown pick_place option(s) ['colour']"),
+    "unknown servo": (["--option", "servo=linear"], "servo='linear' is unknown: allowed hold"),
+    "option without value": (["--option", "servo"], "--option 'servo' must look like KEY=VALUE"),
+    "option twice": (["--option", "servo=hold", "--option", "servo=cubic"], "gives 'servo' twice"),
+    "option for a flag": (["--option", "platform_h=0.1"], "--option platform_h: give it as"),
+    "yaw out of range": (
+        ["--task", "pour", "--option", "object_yaw=4"],
+        "object_yaw=4 is out of range",
+    ),
     "unknown programs": (
         ["--programs", "two"],
         "--programs 'two' is unknown; known: one, per-kind",

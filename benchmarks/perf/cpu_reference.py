@@ -5,8 +5,10 @@ the threaded `mujoco.rollout` peer) step the scene of `envs.scene.make_model` wi
 (float64) and compute the controls with this numpy re-implementation of `envs.controller`:
 the same damped-least-squares step on the flange Jacobian (``mujoco.mj_jac`` at the flange
 site, as `mujoco.mjx.jac`), the same null-space pull, clamps, gains (`ControllerConfig`) and
-joint-limit clipping. The controller is vectorised over a leading batch axis [B] (B = 1 for
-one episode): only the MuJoCo calls (kinematics, Jacobian) run per episode.
+joint-limit clipping, and the same servo reference (`ControllerConfig.servo`: held, or
+the cubic segment of `envs.controller.servo_segment` per substep). The controller is
+vectorised over a leading batch axis [B] (B = 1 for one episode): only the MuJoCo calls
+(kinematics, Jacobian) run per episode.
 
 Observations follow `envs.tasks.base.Task.observe` (flange position, 6-D tool rotation, jaw
 opening, object pose, task target, pour's cup). Reset follows `Task.reset`: keyframe
@@ -34,13 +36,20 @@ from envs.tasks.base import ACT_WIDTH, Task
 
 @dataclasses.dataclass
 class Target:
-    """The controller's target flange pose per episode: pos [B, 3], rot [B, 3, 3]."""
+    """The controller's target flange pose per episode: pos [B, 3], rot [B, 3, 3]; the
+    joint reference at the end of the last period, q_ref and v_ref [B, 7] (None: not
+    tracked; the ``cubic`` servos need it, `reset` sets it)."""
 
     pos: np.ndarray
     rot: np.ndarray
+    q_ref: np.ndarray | None = None
+    v_ref: np.ndarray | None = None
 
     def __getitem__(self, i) -> Target:
-        return Target(self.pos[i], self.rot[i])
+        def pick(x):
+            return None if x is None else x[i]
+
+        return Target(self.pos[i], self.rot[i], pick(self.q_ref), pick(self.v_ref))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,7 +217,30 @@ def control(
     ctrl = np.zeros((len(scenes), scenes[0].model.nu))
     ctrl[:, ids.arm_act] = q_cmd
     ctrl[:, ids.width_act] = np.clip(width, w_lo, w_hi)
-    return ctrl, Target(target_pos, target_rot)
+    return ctrl, Target(target_pos, target_rot, target.q_ref, target.v_ref)
+
+
+def servo_controls(s: Scene, target: Target, ctrl: np.ndarray) -> tuple[np.ndarray, Target]:
+    """The ``cubic`` servos' controls of one episode over one period, as `envs.tasks.base`:
+    (ctrl [n_substeps, nu], the target with the segment's end as its joint reference).
+
+    ``target`` is `control`'s new target (its q_ref/v_ref still those of the last period)
+    and ``ctrl`` [nu] its controls.
+    """
+    m, act, n = s.model, s.ids.arm_act, s.n_substeps
+    period = s.task.dt
+    q0, v0, q1 = target.q_ref[0], target.v_ref[0], ctrl[act]
+    v1 = (q1 - q0) / period
+    x = np.arange(1, n + 1)[:, None] / n
+    x2, x3 = x * x, x * x * x
+    q = (2 * x3 - 3 * x2 + 1) * q0 + (x3 - 2 * x2 + x) * period * v0
+    q = q + (3 * x2 - 2 * x3) * q1 + (x3 - x2) * period * v1
+    qdot = ((6 * x2 - 6 * x) * q0 + (6 * x - 6 * x2) * q1) / period
+    qdot = qdot + (3 * x2 - 4 * x + 1) * v0 + (3 * x2 - 2 * x) * v1
+    kp, kv = m.actuator_gainprm[act, 0], -m.actuator_biasprm[act, 2]
+    ctrls = np.repeat(ctrl[None], n, axis=0)
+    ctrls[:, act] = np.clip(q + kv / kp * qdot, *m.actuator_ctrlrange[act].T)
+    return ctrls, Target(target.pos, target.rot, q1[None], v1[None])
 
 
 def _flange_ik(s: Scene, d: mujoco.MjData, goal: Target, iterations: int = 40) -> None:
@@ -265,20 +297,27 @@ def reset(s: Scene, d: mujoco.MjData, object_pos, object_yaw: float) -> Target:
     d.qpos[qa : qa + 3] = np.asarray(object_pos, np.float64)
     d.qpos[qa + 3 : qa + 7] = [np.cos(object_yaw / 2), 0.0, 0.0, np.sin(object_yaw / 2)]
     kinematics(s, d)
-    if s.task.name == "push":
+    start_pose = getattr(s.task.config, "start_pose", "joint")
+    if start_pose == "grasped":  # push's default
         _push_setup(s, d, np.asarray(object_pos), float(object_yaw))
-    elif getattr(s.task.config, "start_pose", "joint") == "tcp":
+    elif start_pose == "tcp":
         _tcp_start(s, d)
     mujoco.mj_forward(m, d)
+    q = d.qpos[ids.arm_qpos].copy()[None]
     return Target(
-        d.site_xpos[ids.flange_site].copy()[None], d.site_xmat[ids.tcp_site].reshape(1, 3, 3)
+        d.site_xpos[ids.flange_site].copy()[None],
+        d.site_xmat[ids.tcp_site].reshape(1, 3, 3),
+        q,
+        np.zeros_like(q),
     )
 
 
 def substeps(s: Scene, d: mujoco.MjData, ctrl: np.ndarray) -> None:
-    """Holds ``ctrl`` [nu] for ``n_substeps`` `mujoco.mj_step` (one control period)."""
-    d.ctrl[:] = ctrl
-    for _ in range(s.n_substeps):
+    """``n_substeps`` `mujoco.mj_step` (one control period) with ``ctrl``: [nu] held for
+    the period, or [n_substeps, nu], one row per substep."""
+    rows = np.broadcast_to(ctrl, (s.n_substeps, ctrl.shape[-1]))
+    for row in rows:
+        d.ctrl[:] = row
         mujoco.mj_step(s.model, d)
 
 
@@ -294,5 +333,8 @@ def step(
     arm = arm_state([s], [d]) if arm is None else arm
     action = np.asarray(action, np.float64)[None]
     ctrl, target = control([s], arm, target, action[:, :6], action[:, ACT_WIDTH])
-    substeps(s, d, ctrl[0])
+    ctrl = ctrl[0]
+    if s.config.servo == "cubic":
+        ctrl, target = servo_controls(s, target, ctrl)
+    substeps(s, d, ctrl)
     return target

@@ -37,6 +37,8 @@ from envs.controller import (
     control,
     flange_pose,
     init_controller,
+    servo_ctrl,
+    servo_segment,
     solve_flange_ik,
 )
 from envs.geometry import rot6
@@ -159,6 +161,8 @@ class Task:
     objects: ClassVar[tuple[str, ...]] = ()
     # Whether the task tilts the tool, so that adapting methods map the tilt (eq. 2: pour).
     adapts_rotation: ClassVar[bool] = False
+    # What the config's ``start_pose`` accepts (push adds its grasped start).
+    start_poses: ClassVar[tuple[str, ...]] = START_POSES
 
     def __init__(self, robot: str | RobotSpec, grippers: Sequence[str | GripperSpec], config: Any):
         self.robot = get_robot(robot)
@@ -185,7 +189,7 @@ class Task:
         self.object_dof = int(m0.jnt_dofadr[m0.body_jntadr[self.ids.object_body]])
         self.init_data = initial_data(self.mj_models)
         self.geometry = GripperGeometry.stack(self.grippers)
-        self.controller_config = ControllerConfig()
+        self.controller_config = ControllerConfig(servo=getattr(config, "servo", "hold"))
         self.obs_layout = ObsLayout.for_task(self.has_cup)
         self.observation_size = self.obs_layout.obs_dim
         self.action_size = ACTION_SIZE
@@ -380,9 +384,20 @@ class Task:
         )
 
         dof = self.object_dof
+        arm_act = self.ids.arm_act
+        cubic = self.controller_config.servo == "cubic"
+        if cubic:  # the joint reference along one segment, a control per substep
+            q_ref, v_ref, v_end = servo_segment(
+                state.ctrl.q_ref, state.ctrl.v_ref, ctrl[arm_act], self.dt, self.n_substeps
+            )
+            ctrls = jnp.broadcast_to(ctrl, (self.n_substeps, ctrl.shape[0]))
+            ctrls = ctrls.at[:, arm_act].set(servo_ctrl(m, self.idx, q_ref, v_ref))
+            ctrl_state = ctrl_state.replace(q_ref=ctrl[arm_act], v_ref=v_end)
 
-        def substep(carry, _):
+        def substep(carry, ctrl_i):
             d, force, speed = carry
+            if cubic:
+                d = d.replace(ctrl=ctrl_i)
             d = mjx.step(m, d)
             force = jnp.maximum(force, self.surface_force(d))
             speed = jnp.maximum(speed, jnp.linalg.norm(d.qvel[dof : dof + 3]))
@@ -390,7 +405,10 @@ class Task:
 
         zero = jnp.float32(0.0)
         (new_d, surface_force, object_speed), _ = jax.lax.scan(
-            substep, (d.replace(ctrl=ctrl), zero, zero), None, length=self.n_substeps
+            substep,
+            (d.replace(ctrl=ctrl), zero, zero),
+            ctrls if cubic else None,
+            length=self.n_substeps,
         )
         healthy = self._healthy(new_d) & (object_speed < oc.MAX_OBJECT_SPEED)
         frozen = state.done

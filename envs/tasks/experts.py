@@ -223,6 +223,28 @@ def push(state: State, distance: float) -> jax.Array:
     return path.action(state.ctrl, state.t)
 
 
+PUSH_FROM_ABOVE_STEPS = 16 + 8 + 2 + 5 + 15 + 5  # the segments of `push_from_above`
+
+
+def push_from_above(
+    state: State, object_height: float, symmetry: float, distance: float
+) -> jax.Array:
+    """From above the table, jaws open: descend to the pick_place grasp, close, slide the
+    object ``distance`` along +x at the grasp height, hold (`PUSH_FROM_ABOVE_STEPS`)."""
+    g, s = state.gripper, state.start
+    rot = rot_z(fold_yaw(s.object_yaw, symmetry)) @ s.flange_rot
+    tcp_z = grasp_tcp_height(jnp.float32(object_height), jnp.float32(0.0), g)
+    grasp = jnp.array([s.object_pos[0], s.object_pos[1], tcp_z + g.tcp_offset])
+    up = jnp.array([0.0, 0.0, 1.0])
+    path = Path(s.flange_pos, s.flange_rot, g.max_opening)
+    path.move(16, grasp + APPROACH_HEIGHT * up, rot)
+    path.move(8, grasp).move(2)
+    path.move(5, width=jnp.float32(0.0))
+    path.move(15, grasp + jnp.array([distance, 0.0, 0.0]))
+    path.move(5)
+    return path.action(state.ctrl, state.t)
+
+
 def teapot_grasp_point(g: GripperGeometry) -> jax.Array:
     """[3] TCP at the grasp in the teapot's frame: pads on the post, clear of the body."""
     x = jnp.minimum(TEAPOT_POST_X, -TEAPOT_BODY_HALF_X - TEAPOT_BODY_GAP - g.pad_width / 2)

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from envs import props
 from envs.checks import check_range
+from envs.controller import check_servo
 from envs.scene import SceneOptions
 from envs.tasks import experts
 from envs.tasks import outcomes as oc
@@ -57,6 +58,8 @@ class PickPlaceConfig:
         joints); see `envs.tasks.base.START_POSES`.
       pad_contact: "box" (the pads themselves meet the table and platform) or "edge" (a
         capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
+      servo: how the joint servos reach each control tick's targets: "hold" or "cubic"
+        (`envs.controller.SERVOS`).
     """
 
     object: str = "block"
@@ -69,10 +72,12 @@ class PickPlaceConfig:
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
     start_pose: str = "tcp"
     pad_contact: str = "box"
+    servo: str = "hold"
 
     def __post_init__(self):
         as_tuple(self, "object_xy", "platform_xy")
         SceneOptions(**self.scene_options())  # validates object, platform_h, positions
+        check_servo(self.servo)
         check_range("position_noise", self.position_noise, 0.0, 0.05)
         check_range("yaw_noise", self.yaw_noise, 0.0, math.pi / 2)
         check_range("max_steps", self.max_steps, 1, 10_000, integer=True)

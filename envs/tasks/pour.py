@@ -28,6 +28,7 @@ import jax.numpy as jnp
 
 from envs import props
 from envs.checks import check_range
+from envs.controller import check_servo
 from envs.geometry import tilt_angle
 from envs.scene import SceneOptions
 from envs.tasks import experts
@@ -59,6 +60,9 @@ class PourConfig:
       cup_xy: cup centre (m).
       position_noise: half-range of the uniform teapot offset on the platform (m).
       yaw_noise: half-range of the uniform teapot yaw (rad).
+      object_yaw: nominal teapot yaw (rad): 0 points the spout along +x, away from the
+        robot; pi/2 along +y, sideways towards the cup (a pour the Kuka's wrist can reach,
+        `results/README.md`).
       pour_angle: tilt (rad) past which the teapot pours (or spills).
       max_steps: episode length limit (control steps, 10 Hz).
       collision_force: gripper-vs-table/platform force that counts as a collision (N).
@@ -66,6 +70,8 @@ class PourConfig:
         joints); see `envs.tasks.base.START_POSES`.
       pad_contact: "box" (the pads themselves meet the table and platform) or "edge" (a
         capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
+      servo: how the joint servos reach each control tick's targets: "hold" or "cubic"
+        (`envs.controller.SERVOS`).
     """
 
     platform_h: float = 0.09
@@ -73,17 +79,21 @@ class PourConfig:
     cup_xy: tuple[float, float] = SceneOptions.cup_xy
     position_noise: float = 0.01
     yaw_noise: float = math.radians(10.0)
+    object_yaw: float = 0.0
     pour_angle: float = math.radians(45.0)
     max_steps: int = 140
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
     start_pose: str = "tcp"
     pad_contact: str = "box"
+    servo: str = "hold"
 
     def __post_init__(self):
         as_tuple(self, "object_xy", "cup_xy")
         SceneOptions(**self.scene_options())
+        check_servo(self.servo)
         check_range("position_noise", self.position_noise, 0.0, 0.02)
         check_range("yaw_noise", self.yaw_noise, 0.0, math.radians(30.0))
+        check_range("object_yaw", self.object_yaw, -math.pi, math.pi)
         check_range("pour_angle", self.pour_angle, math.radians(20.0), math.radians(75.0))
         check_range("max_steps", self.max_steps, 1, 10_000, integer=True)
         check_range("collision_force", self.collision_force, 0.1, 1000.0)
@@ -126,6 +136,10 @@ class Pour(Task):
 
     def nominal_object_pos(self):
         return (*self.config.object_xy, self.config.platform_h + TEAPOT_REST)
+
+    def sample_object(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+        pos, yaw = super().sample_object(rng)
+        return pos, yaw + self.config.object_yaw
 
     def target(self) -> jax.Array:
         c = self.config

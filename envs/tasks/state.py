@@ -67,6 +67,7 @@ class Metrics:
     done_step: int32, the control step (0-based) whose result decided the outcome, else -1.
     lifted: the object has been held `LIFT_MIN` above its start.
     poured: pour only: tilted past the pour angle with the spout over the cup.
+    gripped: push from above only: both pads have held the object at some step.
     max_surface_force: largest gripper-vs-table/platform normal force so far (N).
     max_rise: largest object height above its start so far (m).
     """
@@ -75,6 +76,7 @@ class Metrics:
     done_step: jax.Array
     lifted: jax.Array
     poured: jax.Array
+    gripped: jax.Array
     max_surface_force: jax.Array
     max_rise: jax.Array
 
@@ -85,6 +87,7 @@ class Metrics:
             done_step=jnp.int32(-1),
             lifted=jnp.array(False),
             poured=jnp.array(False),
+            gripped=jnp.array(False),
             max_surface_force=jnp.float32(0.0),
             max_rise=jnp.float32(0.0),
         )

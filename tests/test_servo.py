@@ -1,0 +1,126 @@
+"""The ``cubic`` joint servos (`envs.controller.servo_segment`, `servo_ctrl`): the segment
+against its closed form, the feed-forward against MuJoCo's position-actuator law, and a
+Kuka pour, its expert succeeding and MJX against the C MuJoCo + numpy mirror
+(`benchmarks.perf.cpu_reference`)."""
+
+import math
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from benchmarks.perf import cpu_reference as ref
+from envs.controller import SERVOS, ControllerConfig, servo_ctrl, servo_segment
+from envs.tasks import OUTCOMES, make_config
+from envs.tasks.base import ACTION_SIZE
+from envs.unroll import episode_keys, make_scripted_rollout
+
+PERIOD, N = 0.1, 20
+
+
+def test_segment_ends_on_the_target_with_the_mean_velocity():
+    rng = np.random.default_rng(0)
+    q0, v0, q1 = (jnp.asarray(rng.normal(size=7), jnp.float32) for _ in range(3))
+    q, qdot, v1 = servo_segment(q0, v0, q1, PERIOD, N)
+    assert q.shape == qdot.shape == (N, 7)
+    np.testing.assert_allclose(q[-1], q1, atol=1e-6)
+    np.testing.assert_allclose(v1, (q1 - q0) / PERIOD, rtol=1e-6)
+    np.testing.assert_allclose(qdot[-1], v1, rtol=1e-5, atol=1e-5)
+    # qdot is q's derivative: a central difference of a finely sampled segment agrees
+    fine_q, fine_qdot, _ = servo_segment(q0, v0, q1, PERIOD, 200)
+    h = PERIOD / 200
+    central = (np.asarray(fine_q[2:]) - np.asarray(fine_q[:-2])) / (2 * h)
+    np.testing.assert_allclose(central, np.asarray(fine_qdot[1:-1]), rtol=1e-3, atol=1e-2)
+    # the segment leaves q0 at v0: the first sample (s = 1/200) lies near them
+    np.testing.assert_allclose(fine_q[0], q0 + h * v0, atol=1e-3)
+
+
+def test_a_target_at_constant_speed_is_a_straight_line():
+    q0 = jnp.linspace(-0.5, 0.5, 7)
+    v = jnp.full(7, 0.3)
+    q, qdot, v1 = servo_segment(q0, v, q0 + v * PERIOD, PERIOD, N)
+    s = np.arange(1, N + 1)[:, None] / N
+    np.testing.assert_allclose(q, q0 + s * PERIOD * v, atol=1e-6)
+    np.testing.assert_allclose(qdot, np.broadcast_to(v, (N, 7)), atol=1e-5)
+    np.testing.assert_allclose(v1, v, atol=1e-5)
+
+
+def test_from_rest_the_reference_moves_one_way():
+    """A step of the target from rest: the reference rises monotonically to it (the cubic
+    -s^3 + 2 s^2), never past it."""
+    q, qdot, _ = servo_segment(jnp.zeros(7), jnp.zeros(7), jnp.full(7, 0.1), PERIOD, N)
+    assert np.all(np.diff(np.asarray(q[:, 0])) > 0) and np.all(np.asarray(qdot) >= 0)
+    assert np.max(q) <= 0.1 + 1e-7
+
+
+def test_feed_forward_is_the_position_actuator_law():
+    """ctrl = q_ref + (kv / kp) qdot_ref makes MuJoCo's kp (ctrl - q) - kv q' equal
+    kp (q_ref - q) + kv (qdot_ref - q'), with the gains the model compiled."""
+    env = envs.load("pick_place", robot="kuka", gripper="G5")
+    m = env.mj_models[0]
+    act = env.ids.arm_act
+    q_ref = np.asarray(m.key_qpos[0][env.ids.arm_qpos])
+    qdot_ref = np.linspace(-0.5, 0.5, 7)
+    ctrl = np.asarray(servo_ctrl(env.model_at(0), env.idx, jnp.asarray(q_ref), qdot_ref))
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    d.qvel[env.ids.arm_dof] = 0.2
+    d.ctrl[act] = ctrl
+    mujoco.mj_forward(m, d)
+    kp, kv = m.actuator_gainprm[act, 0], -m.actuator_biasprm[act, 2]
+    want = kp * (q_ref - d.qpos[env.ids.arm_qpos]) + kv * (qdot_ref - 0.2)
+    np.testing.assert_allclose(d.actuator_force[act], want, rtol=1e-5, atol=1e-4)
+
+
+def test_servo_is_checked_and_hold_is_the_default():
+    assert SERVOS == ("hold", "cubic")
+    assert envs.load("push").controller_config.servo == "hold"
+    assert envs.load("pour", servo="cubic").controller_config == ControllerConfig(servo="cubic")
+    with pytest.raises(ValueError, match="servo='linear' is unknown: allowed hold, cubic"):
+        make_config("pick_place", servo="linear")
+
+
+@pytest.fixture(scope="module")
+def kuka_pour():
+    """The Kuka's pour expert on G5 and G6 with ``cubic`` servos and the pot sideways (one
+    program): (env, the unroll, its keys)."""
+    env = envs.load(
+        "pour", robot="kuka", gripper=["G5", "G6"], servo="cubic", object_yaw=math.pi / 2
+    )
+    steps = 112  # the pour expert releases the pot by step 108
+    run = make_scripted_rollout(env, steps)
+    rngs = episode_keys(0, 0, 2)
+    out = run(
+        rngs, jnp.arange(2, dtype=jnp.int32), jnp.zeros((2, steps, ACTION_SIZE)), jnp.zeros(2, bool)
+    )
+    return env, out, rngs
+
+
+def test_the_kuka_pours_with_cubic_servos_and_the_pot_sideways(kuka_pour):
+    """With ``hold`` servos the Kuka's grip on the post collapsed at the ticks, and with the
+    spout along +x its wrist ran into joint 6's limit (`results/README.md`, pour); with
+    ``cubic`` servos and the spout along +y it pours on G5 and G6 and puts the pot back."""
+    _, out, _ = kuka_pour
+    assert [OUTCOMES[int(o)] for o in out.outcome] == ["success", "success"]
+    assert np.all(np.asarray(out.final.metrics.poured))
+
+
+def test_cubic_servos_match_c_mujoco(kuka_pour):
+    """The expert's first 24 actions of each episode (the approach, before the jaws touch
+    the post) replayed by C MuJoCo (float64) with the numpy controller and servos from the
+    same resets: the observations stay with MJX's (float32)."""
+    env, out, rngs = kuka_pour
+    obs_mjx = np.asarray(out.trace["obs_before"])
+    actions = np.asarray(out.trace["action"])
+    for b in range(2):
+        scene = ref.Scene(env, env.mj_models[b], b)
+        pos, yaw = env.sample_object(rngs[b])
+        d = mujoco.MjData(scene.model)
+        target = ref.reset(scene, d, np.asarray(pos), float(yaw))
+        for t in range(24):
+            arm = ref.arm_state([scene], [d])
+            obs = ref.observe([scene], arm)[0]
+            np.testing.assert_allclose(obs, obs_mjx[b, t], atol=1e-3 if t else 1e-5)
+            target = ref.step(scene, d, target, actions[b, t], arm)

@@ -160,6 +160,8 @@ def test_push_and_pour_configs_validate():
     with pytest.raises(ValueError, match="cup_xy"):
         pour.default_config().replace(cup_xy=(1.0, 0.0))
     assert pour.default_config() is not pour.default_config()
+    with pytest.raises(ValueError, match="return_height=0.3 is out of range"):
+        pour.default_config().replace(return_height=0.3)
 
 
 def test_the_pot_turns_by_object_yaw():

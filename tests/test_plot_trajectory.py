@@ -160,6 +160,9 @@ BAD_INPUT = {
     "bad seed": (["--seed", "-1"], "--seed=-1 is out of range"),
     "bad max steps": (["--max-steps", "0"], "max_steps=0"),
     "not an int": (["--seed", "one"], "invalid int value"),
+    "unknown option": (["--option", "colour=red"], "--option: unknown push option(s)"),
+    "bad option": (["--option", "servo=fast"], "--option: servo='fast' is unknown"),
+    "max steps as option": (["--option", "max_steps=9"], "give it as --max-steps"),
     "unknown height": (["--height", "elbow"], "unknown --height"),
     "unknown tilt axis": (["--tilt-axis", "z"], "unknown --tilt-axis"),
     "missing policy": (["--policy", "{nowhere}"], "does not exist"),
@@ -206,6 +209,12 @@ def test_no_gl_exits_2_naming_mujoco_gl_before_the_episode(policy, tmp_path, cap
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "MUJOCO_GL=disable" in err, err
     assert not out.exists()
+
+
+def test_pour_with_the_pot_sideways_plots_the_tilt_about_x():
+    args = pt._parser().parse_args(["--task", "pour", "--option", "object_yaw=1.5708"])
+    assert pt.validate(args)["tilt_axis"] == "x"
+    assert pt.validate(pt._parser().parse_args(["--task", "pour"]))["tilt_axis"] == "y"
 
 
 def test_default_paths_follow_task_and_gripper():

@@ -10,7 +10,13 @@
 #    pads, the roofline on the card.
 # C: the replay of the loop's actions at 4,096, physics at 256, 1,024 and 4,096 (the plot).
 #
-# Each part is capped (and the whole stage by LIMIT seconds); its log and JSON go to
+# Each part is capped (and the whole stage by LIMIT seconds): its cap is 1.5 x what it took
+# last time on this card + 60 s (`benchmarks/perf/part_walls.py`, results/perf/part_walls.json),
+# else the default below (set from the H200 record of issue 30: physics at 16,384 envs took
+# 133 s at one repeat, the loop at 16,384 printed nothing in 480 s). Each finished part's wall time goes to OUTDIR/r/walls.json; fold it
+# into the record with `python -m benchmarks.perf.part_walls merge OUTDIR/r/walls.json`.
+# Under benchmarks/perf/detached.sh a stage outlives one call: give it LIMIT=3600 or so.
+# Its log and JSON go to
 # OUTDIR/r/ and OUTDIR/perf.tgz is repacked after each part, so a stage cut short keeps
 # what finished. A part that fails, runs past its cap or is skipped for lack of time makes
 # the stage exit 1 (its log or skipped.txt says why); the later parts still run.
@@ -30,8 +36,10 @@ CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
 echo "card: ${CARD:-none}, stage $STAGE"
 FAILED=""
 pack() { tar czf "$OUTDIR/perf.tgz" -C "$OUTDIR" r; }
-part() {  # part NAME CAP_S CMD...
-  local name=$1 cap=$2; shift 2
+part() {  # part NAME DEFAULT_CAP_S CMD...
+  local name=$1 cap; shift
+  cap=$(python3 -m benchmarks.perf.part_walls cap "${CARD:-cpu}" "$name" "$1") || cap=$1
+  shift
   local rem=$((LIMIT - ($(date +%s) - START) - 15))
   ((cap > rem)) && cap=$rem
   if ((cap < 40)); then
@@ -40,34 +48,38 @@ part() {  # part NAME CAP_S CMD...
   echo "== $name (cap $cap s) $(date -u +%T)"
   local t0=$(date +%s)
   timeout -k 5 "$cap" "$@" > "$R/$name.log" 2>&1
-  local rc=$?
-  echo "rc=$rc wall=$(($(date +%s) - t0))" >> "$R/$name.log"
-  ((rc == 0)) || FAILED+=" $name"
+  local rc=$? wall=$(($(date +%s) - t0))
+  echo "rc=$rc wall=$wall" >> "$R/$name.log"
+  if ((rc == 0)); then
+    python3 -m benchmarks.perf.part_walls record "$R/walls.json" "${CARD:-cpu}" "$name" "$wall"
+  else
+    FAILED+=" $name"
+  fi
   tail -25 "$R/$name.log"
   pack
 }
 TP="python3 -m benchmarks.perf.throughput"
 sweep() { part sweep 330 $TP --parts sweep --out "$R/sweep.json"; }
 triton() {
-  XLA_FLAGS=--xla_gpu_triton_gemm_any=true part triton16k 150 $TP --batch 16384 \
+  XLA_FLAGS=--xla_gpu_triton_gemm_any=true part triton16k 240 $TP --batch 16384 \
     --parts physics --repeats 2 --out "$R/physics_box_triton.json"
 }
 case $STAGE in
 A)
   if [[ $CARD == *H100* ]]; then
     cp results/perf/nvidia-h100-80gb-hbm3.json "$R/dev.json"
-    part loop16k 230 $TP --batch 16384 --parts loop --repeats 1 --out "$R/dev.json" --merge
+    part loop16k 560 $TP --batch 16384 --parts loop --repeats 1 --out "$R/dev.json" --merge
     sweep
   else
-    part loop16k 260 $TP --batch 16384 --parts loop,sequential,threaded \
+    part loop16k 600 $TP --batch 16384 --parts loop,sequential,threaded \
       --sequential-episodes 1 --repeats 1 --out "$R/dev.json"
-    part physics16k 150 $TP --batch 16384 --parts physics --repeats 2 --out "$R/dev.json" --merge
+    part physics16k 240 $TP --batch 16384 --parts physics --repeats 2 --out "$R/dev.json" --merge
     triton
   fi
   ;;
 B)
   if [[ $CARD == *H100* ]]; then triton; else sweep; fi
-  part edge16k 150 $TP --batch 16384 --parts physics --repeats 2 --pad-contact edge \
+  part edge16k 240 $TP --batch 16384 --parts physics --repeats 2 --pad-contact edge \
     --out "$R/physics_edge.json"
   part roofline 120 python3 -m benchmarks.perf.roofline --out "$R/roofline.json"
   ;;

@@ -2,7 +2,8 @@
 
     python -m benchmarks.tools.plot_trajectory [--task push] [--robot franka] [--gripper G1] \
         [--methods dp,dp_ap] [--policy DIR] [--seed 0] [--episode 0] [--max-steps N] \
-        [--height tcp|fingertip|flange] [--tilt-axis x|y] [--out PNG] [--video MP4]
+        [--height tcp|fingertip|flange] [--tilt-axis x|y] [--option KEY=VALUE ...] \
+        [--out PNG] [--video MP4]
 
 The paper's push and pour figures: ONE episode (key ``episode_keys(seed, episode)``) of the
 exported diffusion policy in ``--policy`` (default ``results/policies/{task}/diffusion``) on
@@ -28,7 +29,8 @@ outcome:
   of that step; grey: the surface itself.
 - bottom: the tool's swing angle (deg) about world x (``--tilt-axis x``) or y, as
   `dpadapt_jax.adaptation.observation_tilt` computes it from the observation. Default: x, but
-  y for pour, whose expert tilts the teapot about its own y axis (theta_x stays near 0).
+  y for pour, whose expert tilts the teapot about its own y axis (theta_x stays near 0);
+  with the pot turned sideways (``--option object_yaw=1.5708``) that axis is world x again.
   The rollout's QP has no rotation rows, so no tilt bound is drawn; for pour the task's
   ``pour_angle`` (a threshold on the teapot's tilt, not a constraint) is drawn dotted.
 
@@ -74,6 +76,7 @@ from benchmarks.common import (
     OneLineParser,
     check_output_file,
     check_scene,
+    parse_task_options,
 )
 from benchmarks.common import fail as _fail
 
@@ -121,6 +124,12 @@ def _parser() -> argparse.ArgumentParser:
         "--max-steps", type=int, default=None, help="override the task's max_steps (10 Hz steps)"
     )
     parser.add_argument(
+        "--option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="any other task config field (as benchmarks.sweep --option); repeat for more",
+    )
+    parser.add_argument(
         "--height", default="tcp", help="plotted point: tcp (default), fingertip or flange"
     )
     parser.add_argument("--tilt-axis", default=None, help="x or y (default x; y for pour)")
@@ -166,14 +175,21 @@ def validate(args: argparse.Namespace) -> dict:
     methods = parse_methods(args.methods)
     check_range("--episode", args.episode, 0, MAX_EPISODES - 1, integer=True)
     check_range("--seed", args.seed, 0, MAX_SEED, integer=True)
+    extra = parse_task_options("--option", args.option)
+    if "max_steps" in extra:
+        raise ValueError("--option max_steps: give it as --max-steps")
     options = {} if args.max_steps is None else {"max_steps": args.max_steps}
     try:
-        config = make_config(args.task, **options)
+        config = make_config(args.task, **options, **extra)
     except ValueError as err:
-        raise ValueError(f"--max-steps: {err}") from None
+        flag = "--max-steps" if str(err).startswith("max_steps=") else "--option"
+        raise ValueError(f"{flag}: {err}") from None
     if args.height not in HEIGHTS:
         raise ValueError(f"unknown --height {args.height!r}; known: {', '.join(HEIGHTS)}")
-    tilt_axis = args.tilt_axis or ("y" if args.task == "pour" else "x")
+    # pour tilts the pot about its own y axis: world y, or world x with the pot sideways
+    yaw = getattr(config, "object_yaw", 0.0)
+    sideways = abs(math.sin(yaw)) > abs(math.cos(yaw))
+    tilt_axis = args.tilt_axis or ("y" if args.task == "pour" and not sideways else "x")
     if tilt_axis not in TILT_AXES:
         raise ValueError(f"unknown --tilt-axis {tilt_axis!r}; known: {', '.join(TILT_AXES)}")
 

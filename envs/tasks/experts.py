@@ -259,6 +259,7 @@ def pour(
     pour_height: float,
     carry_height: float,
     post_width: float,
+    return_height: float | None = None,
 ) -> jax.Array:
     """Grasp the post, carry the pot beside the cup, tilt it over the cup, put it back.
 
@@ -278,6 +279,9 @@ def pour(
     pot_target = jnp.asarray(cup_mouth) - reach * forward + pour_height * up
     over_cup = pot_target - pot_from_flange
     carry = grasp + carry_height * up
+    # the way back at its own height (default the way out's): the state then tells the two
+    # carries apart, which a policy that sees two frames cannot do from the pose alone
+    back = grasp + (carry_height if return_height is None else return_height) * up
     axis = r_obj @ jnp.array([0.0, 1.0, 0.0])  # tilting about +y lowers the +x spout
     open_w, closed = g.max_opening, jnp.float32(0.0)
     path = Path(s.flange_pos, s.flange_rot, open_w)
@@ -290,8 +294,8 @@ def pour(
     path.pivot(12, pot_target, tilt * axis)
     path.move(3)
     path.pivot(12, pot_target, -tilt * axis)
-    path.move(4, over_cup.at[2].set(carry[2]))
-    path.move(14, carry)
+    path.move(4, over_cup.at[2].set(back[2]))
+    path.move(14, back)
     path.move(6, grasp + PLACE_GAP * up)
     path.move(4, width=open_w)
     path.move(5, grasp + RETREAT_HEIGHT * up)

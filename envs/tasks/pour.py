@@ -66,6 +66,8 @@ class PourConfig:
       pour_angle: tilt (rad) past which the teapot pours (or spills).
       max_steps: episode length limit (control steps, 10 Hz).
       collision_force: gripper-vs-table/platform force that counts as a collision (N).
+      return_height: expert: lift of the pot above its grasp on the way back (m); the way
+        out lifts it `CARRY_HEIGHT` (0.05), the default for both.
       start_pose: "tcp" (the TCP starts where G0's does) or "joint" (the robot's home
         joints); see `envs.tasks.base.START_POSES`.
       pad_contact: "box" (the pads themselves meet the table and platform) or "edge" (a
@@ -83,6 +85,7 @@ class PourConfig:
     pour_angle: float = math.radians(45.0)
     max_steps: int = 140
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
+    return_height: float = CARRY_HEIGHT
     start_pose: str = "tcp"
     pad_contact: str = "box"
     servo: str = "hold"
@@ -94,6 +97,7 @@ class PourConfig:
         check_range("position_noise", self.position_noise, 0.0, 0.02)
         check_range("yaw_noise", self.yaw_noise, 0.0, math.radians(30.0))
         check_range("object_yaw", self.object_yaw, -math.pi, math.pi)
+        check_range("return_height", self.return_height, 0.02, 0.15)
         check_range("pour_angle", self.pour_angle, math.radians(20.0), math.radians(75.0))
         check_range("max_steps", self.max_steps, 1, 10_000, integer=True)
         check_range("collision_force", self.collision_force, 0.1, 1000.0)
@@ -191,4 +195,5 @@ class Pour(Task):
             pour_height=POUR_HEIGHT,
             carry_height=CARRY_HEIGHT,
             post_width=POST_WIDTH,
+            return_height=c.return_height,
         )

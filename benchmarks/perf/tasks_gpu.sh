@@ -1,0 +1,189 @@
+#!/usr/bin/env bash
+# Pour and push with the cubic servos (issue 29's GPU run), in parts:
+#
+#   bash benchmarks/perf/tasks_gpu.sh train WORK OUT  # pour: small and default networks, and
+#                                                     # small on the demonstrations that come
+#                                                     # back higher; pour BC, push from above,
+#                                                     # push BC
+#   bash benchmarks/perf/tasks_gpu.sh base WORK OUT   # each pour policy's dp/dp_ap on Franka G0
+#   bash benchmarks/perf/tasks_gpu.sh pour WORK OUT   # every method, Franka G0/G2/G5, Kuka G5/G6,
+#                                                     # with the better pour policy, + figures
+#   bash benchmarks/perf/tasks_gpu.sh push WORK OUT   # push from above, Franka G0/G1/G2/G5 and
+#                                                     # Kuka G5/G6, + figures
+#   bash benchmarks/perf/tasks_gpu.sh all WORK OUT    # train, base, then pour and push side by side
+#
+# `all` runs past one call's 10 minutes; start it with benchmarks/perf/detached.sh:
+#   bash benchmarks/perf/detached.sh start /tmp/work bash benchmarks/perf/tasks_gpu.sh all /tmp/work /tmp/work/out
+#   bash benchmarks/perf/detached.sh wait /tmp/work 530 $OUT      # again, call after call
+#
+# Every run uses the task options the demonstrations were collected with (their meta.json):
+# pour with cubic servos and the pot sideways, push from above (TCP start, 56 steps) with cubic
+# servos; pour_return's demonstrations carry the pot back 9 cm up instead of 5 cm
+# (`return_height`), so that the way back differs from the way out. WORK keeps the trained runs
+# and exports (pour_small, pour_default, pour_return, pour_bc, push, push_bc); OUT gets the exports as policies.tar.gz (unpack into results/policies/), the
+# training logs and the sweeps' CSV/MD/PNG/JSON.
+# Sizes shrink for a CPU rehearsal through the environment: STEPS (pour diffusion training
+# steps, 18000), PUSH_STEPS (8000), BC_STEPS (20000), BATCH (2048), EPISODES (100 per cell),
+# POUR_DATA (results/datasets/pour_g0_cubic), RETURN_DATA (results/datasets/pour_g0_return),
+# PUSH_DATA (results/datasets/push_g0_above),
+# METHODS (all nine rows), POUR_FRANKA (G0,G2,G5), POUR_KUKA (G5,G6), PUSH_FRANKA
+# (G0,G1,G2,G5), PUSH_KUKA (G5,G6).
+set -euo pipefail
+export PYTHONUNBUFFERED=1
+# The parts run several programs side by side on the card, each allocating as it goes.
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+part=$1 work=$2 out=$3
+STEPS=${STEPS:-18000} PUSH_STEPS=${PUSH_STEPS:-8000} BC_STEPS=${BC_STEPS:-20000}
+BATCH=${BATCH:-2048} EPISODES=${EPISODES:-100}
+POUR_DATA=${POUR_DATA:-results/datasets/pour_g0_cubic}
+PUSH_DATA=${PUSH_DATA:-results/datasets/push_g0_above}
+RETURN_DATA=${RETURN_DATA:-results/datasets/pour_g0_return}
+POUR_OPTS="--option servo=cubic --option object_yaw=1.5707963267948966"
+POURS="pour_small pour_default pour_return"
+PUSH_OPTS="--option servo=cubic --start-pose tcp --max-steps 56"
+PUSH_FIG_OPTS="--option servo=cubic --option start_pose=tcp --max-steps 56"
+ALL=${METHODS:-dp,dp_adapt,dp_proj,dp_ap,dp_ap_posthoc,dp_ap_all,dp_guided,bc,oracle}
+POUR_FRANKA=${POUR_FRANKA:-G0,G2,G5} POUR_KUKA=${POUR_KUKA:-G5,G6}
+PUSH_FRANKA=${PUSH_FRANKA:-G0,G1,G2,G5} PUSH_KUKA=${PUSH_KUKA:-G5,G6}
+mkdir -p "$work" "$out"
+self=${BASH_SOURCE[0]}
+
+train() {  # name, then benchmarks.train's arguments
+  local name=$1
+  shift
+  rm -rf "$work/run_$name" "$work/$name"
+  python -m benchmarks.train --seed 0 --no-progress --out "$work/run_$name" \
+    --export "$work/$name" "$@" > "$out/train_$name.log" 2>&1
+  cp "$work/run_$name/log.jsonl" "$out/${name}_log.jsonl"
+  echo "== trained $name $(date +%T)"
+}
+
+pour_opts() {  # the task options of pour policy $1's demonstrations
+  if [ "$1" = pour_return ]; then echo "$POUR_OPTS --option return_height=0.09"; else echo "$POUR_OPTS"; fi
+}
+
+# The best pour policy on Franka G0 (dp successes in the base sweeps; the first on a tie).
+best_pour() {
+  python - "$out" $POURS <<'EOF'
+import csv, sys
+from pathlib import Path
+
+out = Path(sys.argv[1])
+score = {}
+for name in sys.argv[2:]:
+    path = out / f"base_{name}.csv"
+    if path.exists():
+        rows = [r for r in csv.DictReader(open(path)) if r["method"] == "dp"]
+        score[name] = sum(int(r["successes"]) for r in rows)
+order = sys.argv[2:]
+print(max(score, key=lambda k: (score[k], -order.index(k))) if score else order[0])
+EOF
+}
+
+case "$part" in
+  train)
+    echo "== train $(date +%T)"
+    common="--batch-size $BATCH --learning-rate 1e-3 --checkpoint-every 1000"
+    # shellcheck disable=SC2086
+    {
+      train pour_small --task pour --data "$POUR_DATA" \
+        --config small --steps "$STEPS" $common &
+      train pour_default --task pour --data "$POUR_DATA" \
+        --config default --steps "$STEPS" $common &
+      train pour_return --task pour --data "$RETURN_DATA" \
+        --config small --steps "$STEPS" $common &
+      train push --task push --data "$PUSH_DATA" \
+        --config small --steps "$PUSH_STEPS" $common &
+      train pour_bc --task pour --data "$POUR_DATA" \
+        --config small --policy bc --steps "$BC_STEPS" &
+      train push_bc --task push --data "$PUSH_DATA" \
+        --config small --policy bc --steps "$BC_STEPS" &
+      wait
+    }
+    for name in $POURS push pour_bc push_bc; do
+      [ -d "$work/$name" ] || { echo "== $name did not train; its log ends:"; tail -n 5 "$out/train_$name.log"; exit 1; }
+    done
+    # shellcheck disable=SC2086
+    tar -czf "$out/policies.tar.gz" -C "$work" $POURS pour_bc push push_bc
+    ;;
+  base)
+    echo "== pour's base policies on Franka G0 $(date +%T)"
+    for name in $POURS; do
+      # shellcheck disable=SC2086
+      python -m benchmarks.sweep --task pour --robot franka \
+        --grippers G0 --methods dp,dp_ap $(pour_opts "$name") --checkpoint "$work/$name" \
+        --episodes "$EPISODES" --quiet --out "$out/base_$name.csv" &
+    done
+    wait
+    tail -n 4 "$out"/base_pour_*.md
+    ;;
+  pour)
+    pour=$(best_pour)
+    echo "== pour with $pour $(date +%T)"
+    pids=()
+    for arm in franka kuka; do
+      grippers=$POUR_FRANKA
+      [ "$arm" = kuka ] && grippers=$POUR_KUKA
+      # shellcheck disable=SC2086
+      python -m benchmarks.sweep --task pour --robot "$arm" \
+        --grippers "$grippers" --methods "$ALL" $(pour_opts "$pour") --checkpoint "$work/$pour" \
+        --bc-checkpoint "$work/pour_bc" --episodes "$EPISODES" --quiet \
+        --out "$out/pour_${arm}_cubic.csv" > "$out/pour_$arm.log" 2>&1 &
+      pids+=($!)
+    done
+    status=0
+    for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+    for fig in "franka G2" "kuka G6"; do
+      set -- $fig
+      # shellcheck disable=SC2086
+      python -m benchmarks.tools.plot_trajectory --task pour --robot "$1" --gripper "$2" \
+        --methods dp,dp_ap $(pour_opts "$pour") --policy "$work/$pour" \
+        --out "$out/pour_$1_cubic_trajectory.png" || status=1
+    done
+    tail -n 14 "$out"/pour_*_cubic.md
+    exit "$status"
+    ;;
+  push)
+    echo "== push from above $(date +%T)"
+    pids=()
+    for arm in franka kuka; do
+      grippers=$PUSH_FRANKA
+      [ "$arm" = kuka ] && grippers=$PUSH_KUKA
+      # shellcheck disable=SC2086
+      python -m benchmarks.sweep --task push --robot "$arm" \
+        --grippers "$grippers" --methods "$ALL" $PUSH_OPTS --checkpoint "$work/push" \
+        --bc-checkpoint "$work/push_bc" --episodes "$EPISODES" --quiet \
+        --out "$out/push_${arm}_above.csv" > "$out/push_$arm.log" 2>&1 &
+      pids+=($!)
+    done
+    status=0
+    for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+    for fig in "franka G1" "kuka G6"; do
+      set -- $fig
+      # shellcheck disable=SC2086
+      python -m benchmarks.tools.plot_trajectory --task push --robot "$1" --gripper "$2" \
+        --methods dp,dp_ap $PUSH_FIG_OPTS --policy "$work/push" \
+        --out "$out/push_$1_above_trajectory.png" || status=1
+    done
+    tail -n 14 "$out"/push_*_above.md
+    exit "$status"
+    ;;
+  all)
+    bash "$self" train "$work" "$out"
+    bash "$self" base "$work" "$out"
+    bash "$self" pour "$work" "$out" > "$out/pour.log" 2>&1 &
+    p1=$!
+    bash "$self" push "$work" "$out" > "$out/push.log" 2>&1 &
+    p2=$!
+    status=0
+    wait "$p1" || status=1
+    wait "$p2" || status=1
+    tail -n 30 "$out/pour.log" "$out/push.log"
+    exit "$status"
+    ;;
+  *)
+    echo "unknown part $part: train, base, pour, push or all" >&2
+    exit 2
+    ;;
+esac
+echo "== done $(date +%T)"

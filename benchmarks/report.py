@@ -19,7 +19,9 @@ columns of `FIELDS` in that order (docs/design.md section 10):
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
+import json
 import math
 import os
 import sys
@@ -191,9 +193,27 @@ def _grid_tables(group: Sequence[dict], methods: list[str]) -> list[str]:
     return out
 
 
-def markdown(rows: Sequence[dict]) -> str:
+def changed_options(csv_path: str | os.PathLike) -> dict:
+    """The fields of the task config beside a sweep CSV (its settings JSON) that differ from
+    the task's defaults, other than those the tables name (object, platform); {} without
+    a readable settings file."""
+    path = Path(csv_path).with_suffix(".json")
+    try:
+        settings = json.loads(path.read_text())
+        task, held = settings["task"], settings["task_config"]
+        from envs.tasks import make_config
+
+        default = json.loads(json.dumps(dataclasses.asdict(make_config(task))))
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    skip = {"object", "platform_h"}
+    return {k: v for k, v in sorted(held.items()) if k not in skip and default.get(k) != v}
+
+
+def markdown(rows: Sequence[dict], options: dict | None = None) -> str:
     """Success rates (%) with Wilson intervals: one table per scene, methods x grippers (a
-    gripper grid: one tcp_offset x max_opening matrix per method)."""
+    gripper grid: one tcp_offset x max_opening matrix per method); ``options`` (task config
+    fields not at their defaults, `changed_options`) are named under each table."""
     out = []
     for (task, robot, obj, platform), group in _groups(rows).items():
         grippers = _ordered(r["gripper"] for r in group)
@@ -216,6 +236,9 @@ def markdown(rows: Sequence[dict]) -> str:
             f"\nSuccess % [Wilson 95%]; {episodes} episodes; seed {group[0]['seed']}; "
             f"device {', '.join(device)}; git {', '.join(shas)}.\n"
         )
+        if options:
+            named = ", ".join(f"{k}={v!r}" for k, v in options.items())
+            out.append(f"Task options other than the defaults: {named}.\n")
         failures = []
         for m in methods:
             for g in grippers:
@@ -328,7 +351,7 @@ def write_all(csv_path: str | os.PathLike, rows: Sequence[dict]) -> None:
     """CSV, Markdown and PNG of ``rows``, each written atomically."""
     md_path, png_path = side_paths(csv_path)
     write_atomic(csv_path, csv_text(rows))
-    write_atomic(md_path, markdown(rows))
+    write_atomic(md_path, markdown(rows, changed_options(csv_path)))
     plot(rows, png_path)
 
 
@@ -347,9 +370,10 @@ def main(argv: list[str] | None = None) -> int:
             check_output_file("the report's output", Path(side))
     except ValueError as err:
         fail(f"benchmarks.report: error: {err}")
-    write_atomic(md_path, markdown(rows))
+    text = markdown(rows, changed_options(args.csv))
+    write_atomic(md_path, text)
     plot(rows, png_path)
-    print(markdown(rows))
+    print(text)
     return 0
 
 

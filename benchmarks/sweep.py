@@ -994,7 +994,11 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 130
-    print(report.markdown([r for r in rows if r["task"] == spec.task]))
+    print(
+        report.markdown(
+            [r for r in rows if r["task"] == spec.task], report.changed_options(spec.out)
+        )
+    )
     md, png = report.side_paths(spec.out)
     print(f"wrote {spec.out}, {md}, {png} in {time.perf_counter() - t0:.1f} s")
     return 0

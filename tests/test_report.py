@@ -107,3 +107,21 @@ def test_bad_csv_inputs_are_one_line_errors_that_write_nothing(tmp_path, capsys)
         "sweep.csv",
         "twice.csv",
     ]
+
+
+def test_task_options_off_their_defaults_are_named(tmp_path):
+    import dataclasses
+    import json
+
+    from envs.tasks import make_config
+
+    csv_path = tmp_path / "sweep.csv"
+    assert report.changed_options(csv_path) == {}  # no settings file
+    config = dataclasses.asdict(make_config("pick_place", servo="cubic", platform_h=0.22))
+    settings = {"task": "pick_place", "robot": "franka", "task_config": config}
+    csv_path.with_suffix(".json").write_text(json.dumps(settings))
+    options = report.changed_options(csv_path)
+    assert options == {"servo": "cubic"}  # the platform is in the table's title
+    md = report.markdown([row("dp", "G0", 0.1034, 0.08, 9)], options)
+    assert "Task options other than the defaults: servo='cubic'." in md
+    assert "Task options" not in report.markdown([row("dp", "G0", 0.1034, 0.08, 9)])

@@ -140,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     from envs.tasks.base import CONTROL_HZ
     from envs.tasks.outcomes import OUTCOMES
 
+    version = code_version()  # of the code that runs, before anything can change the checkout
     env = load(args.task, robot=args.robot, gripper=args.gripper, config=config)
     device = jax.devices()[0].platform
     batch_size = args.batch_size or (CPU_BATCH if device == "cpu" else GPU_BATCH)
@@ -160,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
             "gripper": args.gripper,
             "seed": args.seed,
             "control_hz": CONTROL_HZ,
-            "code_version": code_version(),
+            "code_version": version,
             "episodes_run": args.episodes,
             "episodes_kept": kept,
             "keep_failures": bool(args.keep_failures),

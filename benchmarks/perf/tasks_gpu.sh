@@ -11,6 +11,9 @@
 #   bash benchmarks/perf/tasks_gpu.sh push WORK OUT   # push from above, Franka G0/G1/G2/G5 and
 #                                                     # Kuka G5/G6, + figures
 #   bash benchmarks/perf/tasks_gpu.sh all WORK OUT    # train, base, then pour and push side by side
+#   bash benchmarks/perf/tasks_gpu.sh rerun WORK OUT  # the shipped policies' case 1, case 3,
+#                                                     # push and heatmap sweeps again with cubic
+#                                                     # servos: which cells the controller moves
 #
 # `all` runs past one call's 10 minutes; start it with benchmarks/perf/detached.sh:
 #   bash benchmarks/perf/detached.sh start /tmp/work bash benchmarks/perf/tasks_gpu.sh all /tmp/work /tmp/work/out
@@ -181,8 +184,24 @@ case "$part" in
     tail -n 30 "$out/pour.log" "$out/push.log"
     exit "$status"
     ;;
+  rerun)
+    echo "== the shipped results with cubic servos $(date +%T)"
+    pids=()
+    for name in case1 case3 push_franka push_kuka heatmap; do
+      # the experiment's own sweep (benchmarks.reproduce), the servos changed, its own CSV
+      args=$(python -c "from benchmarks import reproduce; print(reproduce.EXPERIMENTS['$name'][0])")
+      # shellcheck disable=SC2086
+      python -m benchmarks.sweep $args --option servo=cubic --episodes "$EPISODES" --seed 0 \
+        --quiet --out "$out/${name}_cubic.csv" > "$out/rerun_$name.log" 2>&1 &
+      pids+=($!)
+    done
+    status=0
+    for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+    tail -n 14 "$out"/*_cubic.md
+    exit "$status"
+    ;;
   *)
-    echo "unknown part $part: train, base, pour, push or all" >&2
+    echo "unknown part $part: train, base, pour, push, all or rerun" >&2
     exit 2
     ;;
 esac

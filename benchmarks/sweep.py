@@ -7,7 +7,7 @@
     python -m benchmarks.sweep --grid tcp_offset=0.06:0.24:10,max_opening=0.06:0.12:4 \\
         --methods dp,dp_adapt,dp_proj,dp_ap --episodes 100 --out results/sweeps/heatmap.csv
     python -m benchmarks.sweep --config smoke       # the CI configuration
-    python -m benchmarks.sweep --task pour --robot kuka --grippers G5,G6 --methods oracle \
+    python -m benchmarks.sweep --task pour --robot kuka --grippers G5,G6 --methods oracle \\
         --option servo=cubic --option object_yaw=1.5708   # any other task config field
 
 Every episode of every cell runs inside one compiled program (`dpadapt_jax.rollout.
@@ -160,7 +160,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="benchmarks.sweep",
         description=__doc__.splitlines()[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="\n".join(__doc__.splitlines()[1:10]),
+        epilog="\n".join(__doc__.splitlines()[1:12]),
     )
     p.add_argument("--config", default="default", help=f"preset: {', '.join(CONFIGS)}")
     p.add_argument("--task", help=f"one of {', '.join(TASKS)} (default pick_place)")

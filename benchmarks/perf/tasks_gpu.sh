@@ -83,6 +83,33 @@ print(max(score, key=lambda k: (score[k], -order.index(k))) if score else order[
 EOF
 }
 
+# Every method of TASK on both arms with policy WORK/POLICY and BC WORK/BC, side by side on
+# the card, then the dp-vs-dp_ap trajectory figure on one gripper per arm; exits with 1 if
+# any of them failed. Arguments: TASK POLICY BC SUFFIX SWEEP_OPTS FIGURE_OPTS FRANKA_GRIPPERS
+# KUKA_GRIPPERS FRANKA_FIGURE_GRIPPER KUKA_FIGURE_GRIPPER.
+every_method() {
+  local task=$1 policy=$2 bc=$3 suffix=$4 opts=$5 fig_opts=$6 status=0 arm grippers
+  local -A on=([franka]=$7 [kuka]=$8) fig=([franka]=$9 [kuka]=${10})
+  local pids=()
+  for arm in franka kuka; do
+    # shellcheck disable=SC2086
+    python -m benchmarks.sweep --task "$task" --robot "$arm" --grippers "${on[$arm]}" \
+      --methods "$ALL" $opts --checkpoint "$work/$policy" --bc-checkpoint "$work/$bc" \
+      --episodes "$EPISODES" --quiet --out "$out/${task}_${arm}_$suffix.csv" \
+      > "$out/${task}_$arm.log" 2>&1 &
+    pids+=($!)
+  done
+  for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+  for arm in franka kuka; do
+    # shellcheck disable=SC2086
+    python -m benchmarks.tools.plot_trajectory --task "$task" --robot "$arm" \
+      --gripper "${fig[$arm]}" --methods dp,dp_ap $fig_opts --policy "$work/$policy" \
+      --out "$out/${task}_${arm}_${suffix}_trajectory.png" || status=1
+  done
+  tail -n 14 "$out"/"${task}"_*_"$suffix".md
+  exit "$status"
+}
+
 case "$part" in
   train)
     echo "== train $(date +%T)"
@@ -123,53 +150,13 @@ case "$part" in
   pour)
     pour=$(best_pour)
     echo "== pour with $pour $(date +%T)"
-    pids=()
-    for arm in franka kuka; do
-      grippers=$POUR_FRANKA
-      [ "$arm" = kuka ] && grippers=$POUR_KUKA
-      # shellcheck disable=SC2086
-      python -m benchmarks.sweep --task pour --robot "$arm" \
-        --grippers "$grippers" --methods "$ALL" $(pour_opts "$pour") --checkpoint "$work/$pour" \
-        --bc-checkpoint "$work/pour_bc" --episodes "$EPISODES" --quiet \
-        --out "$out/pour_${arm}_cubic.csv" > "$out/pour_$arm.log" 2>&1 &
-      pids+=($!)
-    done
-    status=0
-    for pid in "${pids[@]}"; do wait "$pid" || status=1; done
-    for fig in "franka G2" "kuka G6"; do
-      set -- $fig
-      # shellcheck disable=SC2086
-      python -m benchmarks.tools.plot_trajectory --task pour --robot "$1" --gripper "$2" \
-        --methods dp,dp_ap $(pour_opts "$pour") --policy "$work/$pour" \
-        --out "$out/pour_$1_cubic_trajectory.png" || status=1
-    done
-    tail -n 14 "$out"/pour_*_cubic.md
-    exit "$status"
+    every_method pour "$pour" pour_bc cubic "$(pour_opts "$pour")" "$(pour_opts "$pour")" \
+      "$POUR_FRANKA" "$POUR_KUKA" G2 G6
     ;;
   push)
     echo "== push from above $(date +%T)"
-    pids=()
-    for arm in franka kuka; do
-      grippers=$PUSH_FRANKA
-      [ "$arm" = kuka ] && grippers=$PUSH_KUKA
-      # shellcheck disable=SC2086
-      python -m benchmarks.sweep --task push --robot "$arm" \
-        --grippers "$grippers" --methods "$ALL" $PUSH_OPTS --checkpoint "$work/push" \
-        --bc-checkpoint "$work/push_bc" --episodes "$EPISODES" --quiet \
-        --out "$out/push_${arm}_above.csv" > "$out/push_$arm.log" 2>&1 &
-      pids+=($!)
-    done
-    status=0
-    for pid in "${pids[@]}"; do wait "$pid" || status=1; done
-    for fig in "franka G1" "kuka G6"; do
-      set -- $fig
-      # shellcheck disable=SC2086
-      python -m benchmarks.tools.plot_trajectory --task push --robot "$1" --gripper "$2" \
-        --methods dp,dp_ap $PUSH_FIG_OPTS --policy "$work/push" \
-        --out "$out/push_$1_above_trajectory.png" || status=1
-    done
-    tail -n 14 "$out"/push_*_above.md
-    exit "$status"
+    every_method push push push_bc above "$PUSH_OPTS" "$PUSH_FIG_OPTS" \
+      "$PUSH_FRANKA" "$PUSH_KUKA" G1 G6
     ;;
   all)
     bash "$self" train "$work" "$out"

@@ -7,8 +7,9 @@
 #       status to WORK/detached.rc. CMD should write what must come back under WORK/out.
 #   bash benchmarks/perf/detached.sh wait WORK SECONDS OUT
 #       waits until CMD has ended or SECONDS have passed, printing the log's lines not shown by an
-#       earlier wait, then packs WORK/out into OUT/out.tar.gz and copies the log to OUT/detached.log
-#       (a device call returns at most 8 files). Exits 0 once CMD has ended with status 0,
+#       earlier wait, then packs WORK/out into OUT/out.tar.gz (in 15 MiB parts out.tar.gz.part-aa,
+#       -ab... when larger) and copies the log to OUT/detached.log (a device call returns at most
+#       8 files, each under 16 MiB). Exits 0 once CMD has ended with status 0,
 #       3 while it still runs, and CMD's status if it failed.
 #
 # A warm machine keeps WORK (for example under /tmp) between calls that follow each other
@@ -56,7 +57,13 @@ case "$verb" in
     done
     sed -n "$((shown + 1)),\$p" "$log"
     wc -l < "$log" > "$work/detached.shown"
+    rm -f "$out"/out.tar.gz*
     tar -czf "$out/out.tar.gz" -C "$work" out
+    # A file comes back only under 16 MiB: a larger pack comes back in 15 MiB parts
+    # (join them with cat out.tar.gz.part-* > out.tar.gz).
+    if [ "$(stat -c %s "$out/out.tar.gz")" -gt $((15 * 1024 * 1024)) ]; then
+      split -b 15M "$out/out.tar.gz" "$out/out.tar.gz.part-" && rm "$out/out.tar.gz"
+    fi
     cp "$log" "$out/detached.log"
     if [ -f "$rc" ]; then
       status=$(cat "$rc")

@@ -23,7 +23,8 @@
 # pour with cubic servos and the pot sideways, push from above (TCP start, 56 steps) with cubic
 # servos; pour_return's demonstrations carry the pot back 9 cm up instead of 5 cm
 # (`return_height`), so that the way back differs from the way out. WORK keeps the trained runs
-# and exports (pour_small, pour_default, pour_return, pour_bc, push, push_bc); OUT gets the exports as policies.tar.gz (unpack into results/policies/), the
+# and exports (pour_small, pour_default, pour_return, pour_bc, push, push_bc); OUT gets the
+# shippable exports (all but pour_default) as policies.tar.gz (unpack into results/policies/), the
 # training logs and the sweeps' CSV/MD/PNG/JSON.
 # Sizes shrink for a CPU rehearsal through the environment: STEPS (pour diffusion training
 # steps, 18000), PUSH_STEPS (8000), BC_STEPS (20000), BATCH (2048), EPISODES (100 per cell),
@@ -65,9 +66,12 @@ pour_opts() {  # the task options of pour policy $1's demonstrations
   if [ "$1" = pour_return ]; then echo "$POUR_OPTS --option return_height=0.09"; else echo "$POUR_OPTS"; fi
 }
 
-# The best pour policy on Franka G0 (dp successes in the base sweeps; the first on a tie).
+# The best shippable pour policy on Franka G0 (dp successes in the base sweeps; the first on a
+# tie). The default network (about 40 MB exported) is measured but not shipped: the repository
+# travels to the device in one call of 64 MiB, and it holds 41 MB already.
+SHIPPED_POURS="pour_small pour_return"
 best_pour() {
-  python - "$out" $POURS <<'EOF'
+  python - "$out" $SHIPPED_POURS <<'EOF'
 import csv, sys
 from pathlib import Path
 
@@ -134,7 +138,7 @@ case "$part" in
       [ -d "$work/$name" ] || { echo "== $name did not train; its log ends:"; tail -n 5 "$out/train_$name.log"; exit 1; }
     done
     # shellcheck disable=SC2086
-    tar -czf "$out/policies.tar.gz" -C "$work" $POURS pour_bc push push_bc
+    tar -czf "$out/policies.tar.gz" -C "$work" $SHIPPED_POURS pour_bc push push_bc
     ;;
   base)
     echo "== pour's base policies on Franka G0 $(date +%T)"

@@ -180,7 +180,7 @@ def policy_actor(
         for i, (name, (j, vision)) in enumerate(views.items()):
             k = jax.random.fold_in(key, i)
             grasp = grasp_params(configs[j], params[j])
-            frames[name] = frames_from_qpos(vision, m, state.data, qpos_history, k, grasp)
+            frames[name] = frames_from_qpos(vision, m, env.view_data(state), qpos_history, k, grasp)
         return frames
 
     def prepare(shared, configs_b, inputs):

@@ -27,6 +27,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from envs.physics import EPISODE_AXIS
+
 # Keyframes are static in mjx.Model but never read by the physics; configurations differ
 # there (e.g. the open finger width), so a batch drops them: make starting data with
 # `initial_data` from the C models instead.
@@ -84,12 +86,15 @@ def _static_differences(a: mjx.Model, b: mjx.Model) -> list[str]:
     return out
 
 
-def batch_models(models: Sequence[mujoco.MjModel]) -> tuple[mjx.Model, mjx.Model]:
+def batch_models(
+    models: Sequence[mujoco.MjModel], impl: str = "jax"
+) -> tuple[mjx.Model, mjx.Model]:
     """Stacks models of one structure into a batched `mjx.Model` and its ``in_axes``.
 
     Args:
       models: G compiled models that differ only in array values (sizes, positions,
         masses, ranges, gains), e.g. one scene with G gripper geometries.
+      impl: MJX's implementation, ``jax`` or ``warp`` (`envs.physics`).
 
     Returns:
       (batched, in_axes): leaves that differ across the batch are stacked to shape
@@ -112,7 +117,7 @@ def batch_models(models: Sequence[mujoco.MjModel]) -> tuple[mjx.Model, mjx.Model
                 f"model {i} differs from model 0 in static fields (sizes: {', '.join(diff)}): "
                 "only array values may differ within a batch"
             )
-    mx = _fix_hfield_rbound(_drop_keyframes([mjx.put_model(m) for m in models]))
+    mx = _fix_hfield_rbound(_drop_keyframes([mjx.put_model(m, impl=impl) for m in models]))
     leaves0, treedef0 = jax.tree_util.tree_flatten(mx[0])
     flat = [leaves0]
     for i, m in enumerate(mx[1:], start=1):
@@ -186,7 +191,7 @@ def batched(fn: Callable, in_axes: int | None | tuple = 0, *, mode: str | None =
         if len(axes) != len(args):
             raise ValueError(f"in_axes has {len(axes)} entries for {len(args)} arguments")
         if (mode or default_mode()) == "vmap":
-            return jax.vmap(fn, in_axes=axes)(*args)
+            return jax.vmap(fn, in_axes=axes, axis_name=EPISODE_AXIS)(*args)
         flat, treedefs, flat_axes = [], [], []
         for a, ax in zip(args, axes, strict=False):
             leaves, td = jax.tree_util.tree_flatten(a)

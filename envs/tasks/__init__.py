@@ -72,11 +72,14 @@ def load(
     robot: str | RobotSpec = "franka",
     gripper: str | GripperSpec | Sequence[str | GripperSpec] = "G0",
     config=None,
+    *,
+    backend: str = "jax",
     **options,
 ) -> Task:
-    """Builds the environment of ``task`` for ``robot`` and one or several grippers."""
+    """Builds the environment of ``task`` for ``robot`` and one or several grippers, stepped
+    by physics ``backend`` (`envs.physics.BACKENDS`)."""
     _module(task)
-    return ALL_TASKS[task][1](robot, gripper, make_config(task, config, **options))
+    return ALL_TASKS[task][1](robot, gripper, make_config(task, config, **options), backend=backend)
 
 
 __all__ = [

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from envs import physics
 from envs.batching import batch_models, batched, initial_data
 from envs.controller import (
     ArmIndex,
@@ -151,8 +152,11 @@ class Task:
       name: task name (registry key); config: the task's frozen config.
       robot: `RobotSpec`; grippers: the G `GripperSpec`s (``State.config`` indexes them).
       mj_models: the G compiled C models; model / model_axes: the batched `mjx.Model` and
-        its ``in_axes`` (`batch_models`); idx: static indices; geometry: `GripperGeometry`
-        [G]; observation_size: Do; action_size: Da = 7; dt: control period (s).
+        its ``in_axes`` (`batch_models`, MJX's JAX implementation: kinematics, cameras);
+        backend: the physics backend that steps the scenes (`envs.physics`: ``jax`` or
+        ``warp``, with `physics_model_at` its model); idx: static indices; geometry:
+        `GripperGeometry` [G]; observation_size: Do; action_size: Da = 7; dt: control
+        period (s).
     """
 
     name: ClassVar[str] = ""
@@ -164,7 +168,21 @@ class Task:
     # What the config's ``start_pose`` accepts (push adds its grasped start).
     start_poses: ClassVar[tuple[str, ...]] = START_POSES
 
-    def __init__(self, robot: str | RobotSpec, grippers: Sequence[str | GripperSpec], config: Any):
+    def __init__(
+        self,
+        robot: str | RobotSpec,
+        grippers: Sequence[str | GripperSpec],
+        config: Any,
+        *,
+        backend: str = "jax",
+        warp_sizes: physics.WarpSizes | None = None,
+    ):
+        self.backend = physics.check_backend(backend)
+        if warp_sizes is not None and not isinstance(warp_sizes, physics.WarpSizes):
+            raise ValueError(f"warp_sizes={warp_sizes!r} must be an envs.physics.WarpSizes")
+        self.warp_sizes = warp_sizes or physics.WarpSizes()
+        if self.backend == "warp":
+            physics.require_warp()
         self.robot = get_robot(robot)
         if isinstance(grippers, str | GripperSpec):
             grippers = (grippers,)
@@ -179,10 +197,9 @@ class Task:
             for g in self.grippers
         ]
         self.model, self.model_axes = batch_models(self.mj_models)
-        self._model_leaves, self._model_treedef = jax.tree_util.tree_flatten(self.model)
-        self._model_axes = jax.tree_util.tree_flatten(self.model_axes, is_leaf=lambda x: x is None)[
-            0
-        ]
+        self._models = {"jax": self._flat_model(self.model, self.model_axes)}
+        if self.backend == "warp":
+            self._models["warp"] = self._flat_model(*batch_models(self.mj_models, impl="warp"))
         self.idx = ArmIndex.from_model(self.mj_models[0])
         self.ids = self.idx.ids
         m0 = self.mj_models[0]
@@ -231,6 +248,8 @@ class Task:
             self.grippers,
             self.config,
             self.controller_config,
+            self.backend,
+            self.warp_sizes if self.backend == "warp" else None,
         )
 
     def target(self) -> jax.Array:
@@ -279,13 +298,36 @@ class Task:
 
     # -- batch helpers ------------------------------------------------------------------
 
-    def model_at(self, config: jax.Array) -> mjx.Model:
-        """The `mjx.Model` of gripper ``config`` (a traced int is fine)."""
-        leaves = [
-            leaf if ax is None else leaf[config]
-            for leaf, ax in zip(self._model_leaves, self._model_axes, strict=True)
+    @staticmethod
+    def _flat_model(model: mjx.Model, axes: mjx.Model) -> tuple:
+        leaves, treedef = jax.tree_util.tree_flatten(model)
+        flat_axes = jax.tree_util.tree_flatten(axes, is_leaf=lambda x: x is None)[0]
+        return leaves, flat_axes, treedef
+
+    def _model(self, impl: str, config: jax.Array) -> mjx.Model:
+        leaves, axes, treedef = self._models[impl]
+        picked = [
+            leaf if ax is None else leaf[config] for leaf, ax in zip(leaves, axes, strict=True)
         ]
-        return jax.tree_util.tree_unflatten(self._model_treedef, leaves)
+        return jax.tree_util.tree_unflatten(treedef, picked)
+
+    def model_at(self, config: jax.Array) -> mjx.Model:
+        """The JAX-implementation `mjx.Model` of gripper ``config`` (a traced int is fine):
+        kinematics, ray casting and cameras, whatever the physics backend."""
+        return self._model("jax", config)
+
+    def physics_model_at(self, config: jax.Array) -> mjx.Model:
+        """The model of gripper ``config`` that the physics backend steps (`model_at` for
+        ``jax``; MJX-Warp's for ``warp``)."""
+        return self._model(self.backend, config)
+
+    def view_data(self, state: State) -> mjx.Data:
+        """JAX-implementation data of the episode's scene for what reads only the poses that
+        kinematics computes from ``qpos`` (cameras: `dpadapt_jax.vision.frames_from_qpos`):
+        the state's own with the JAX backend, its gripper's keyframe data with Warp."""
+        if self.backend == "jax":
+            return state.data
+        return jax.tree_util.tree_map(lambda x: x[state.config], self.init_data)
 
     def reset_batch(self, rngs: jax.Array, configs: jax.Array) -> State:
         """`reset` over [B] keys and [B] gripper indices."""
@@ -300,8 +342,10 @@ class Task:
     def reset(self, rng: jax.Array, config: jax.Array | int = 0) -> State:
         """A fresh episode of gripper ``config`` with the object pose sampled from ``rng``."""
         config = jnp.asarray(config, dtype=jnp.int32)
-        m = self.model_at(config)
+        m = self.physics_model_at(config)
         d = jax.tree_util.tree_map(lambda x: x[config], self.init_data)
+        if self.backend == "warp":  # the keyframe's state in MJX-Warp data (its own pool)
+            d = physics.initial_data(self.mj_models[0], d, self.warp_sizes)
         geometry = jax.tree_util.tree_map(lambda x: x[config], self.geometry)
         pos, yaw = self.sample_object(rng)
         quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
@@ -341,34 +385,29 @@ class Task:
             parts.append(self.cup())
         return jnp.concatenate(parts).astype(jnp.float32)
 
-    def _normal_forces(self, d: mjx.Data) -> jax.Array:
-        contact = d._impl.contact
-        address = jnp.asarray(contact.efc_address)
-        force = d._impl.efc_force[jnp.maximum(address, 0)]
-        return jnp.where(address >= 0, force, 0.0)
-
-    def _between(self, d: mjx.Data, a: np.ndarray, b: np.ndarray) -> jax.Array:
-        g = d._impl.contact.geom
+    @staticmethod
+    def _between(g: jax.Array, a: np.ndarray, b: np.ndarray) -> jax.Array:
         g0, g1 = g[:, 0], g[:, 1]
         return (jnp.isin(g0, a) & jnp.isin(g1, b)) | (jnp.isin(g0, b) & jnp.isin(g1, a))
 
     def surface_force(self, d: mjx.Data) -> jax.Array:
         """Total normal force (N) of pads + palm on the table and platform."""
-        mask = self._between(d, self._surface_grip, self._surfaces)
-        return jnp.sum(jnp.where(mask, self._normal_forces(d), 0.0))
+        geom, force = physics.contact_forces(d)
+        mask = self._between(geom, self._surface_grip, self._surfaces)
+        return jnp.sum(jnp.where(mask, force, 0.0))
 
     def pad_forces(self, d: mjx.Data) -> jax.Array:
         """[2] normal force (N) of the left and right pad on the object."""
-        f = self._normal_forces(d)
-        left = self._between(d, self._grip[:1], self._object_geoms)
-        right = self._between(d, self._grip[1:2], self._object_geoms)
+        geom, f = physics.contact_forces(d)
+        left = self._between(geom, self._grip[:1], self._object_geoms)
+        right = self._between(geom, self._grip[1:2], self._object_geoms)
         return jnp.stack([jnp.sum(jnp.where(left, f, 0.0)), jnp.sum(jnp.where(right, f, 0.0))])
 
     def _healthy(self, d: mjx.Data) -> jax.Array:
         finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
         finite &= jnp.all(jnp.isfinite(d.xpos))
         calm = jnp.max(jnp.abs(d.qvel)) < oc.DIVERGENCE_SPEED
-        return finite & calm
+        return finite & calm & ~physics.overflow(d)
 
     def step(self, state: State, action: jax.Array, freeze: bool = True) -> State:
         """One control step (0.1 s) of one episode; decided episodes stay frozen.
@@ -377,7 +416,7 @@ class Task:
         on; its outcome and metrics stay latched (demonstrations that show what follows the
         deciding step).
         """
-        m = self.model_at(state.config)
+        m = self.physics_model_at(state.config)
         d = state.data
         ctrl, ctrl_state = control(
             m, d, self.idx, state.ctrl, action[:6], action[ACT_WIDTH], self.controller_config
@@ -413,7 +452,7 @@ class Task:
         healthy = self._healthy(new_d) & (object_speed < oc.MAX_OBJECT_SPEED)
         frozen = state.done
         keep_old = (frozen & freeze) | ~healthy
-        new_d = _select(keep_old, d, new_d)
+        new_d = new_d.where(keep_old, d)  # leaves MJX-Warp's shared contact pool alone
         ctrl_state = _select(keep_old, state.ctrl, ctrl_state)
 
         ids = self.ids

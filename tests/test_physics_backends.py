@@ -1,0 +1,120 @@
+"""The physics backends (`envs.physics`): MJX-Warp against MJX's JAX implementation and C
+MuJoCo on the pick-and-place scene, and the switch's bad input.
+
+The Warp tests need ``warp-lang`` (the ``warp`` extra) and are skipped without it; CI does not
+install it. On a CPU, Warp compiles its kernels on first use (about a minute, cached under
+``~/.cache/warp``)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from benchmarks.perf import cpu_reference as ref
+from envs import physics
+from envs.tasks import OUTCOMES
+from envs.tasks.base import ACTION_SIZE, OBS_FLANGE_POS, OBS_OBJECT_POS
+from envs.unroll import episode_keys, make_scripted_rollout
+
+needs_warp = pytest.mark.skipif(not physics.warp_available(), reason="warp-lang is not installed")
+GRIPPERS = ["G0", "G1"]  # one batched model, a gripper per episode
+
+
+def test_an_unknown_backend_is_named():
+    with pytest.raises(ValueError, match=r"backend='mjx' is unknown: allowed jax, warp"):
+        envs.load("pick_place", backend="mjx")
+
+
+def test_warp_without_warp_lang_says_how_to_install(monkeypatch):
+    monkeypatch.setattr(physics, "warp_available", lambda: False)
+    with pytest.raises(RuntimeError, match=r'pip install -e "\.\[warp\]"'):
+        envs.load("pick_place", backend="warp")
+
+
+@pytest.mark.parametrize("field", ["contacts", "rows"])
+def test_warp_sizes_are_checked(field):
+    with pytest.raises(ValueError, match=rf"{field}=0: allowed integers >= 1"):
+        physics.WarpSizes(**{field: 0})
+
+
+def _expert(env, n: int = 2):
+    run = make_scripted_rollout(env)
+    rngs = episode_keys(0, 0, n)
+    configs = jnp.arange(n, dtype=jnp.int32) % len(env.grippers)
+    out = run(rngs, configs, jnp.zeros((n, env.max_steps, ACTION_SIZE)), jnp.zeros(n, bool))
+    return out, rngs
+
+
+@pytest.fixture(scope="module")
+def both():
+    """The pick-and-place expert on Franka G0 and G1 (one program each backend)."""
+    return {
+        b: _expert(envs.load("pick_place", gripper=GRIPPERS, backend=b)) for b in ("jax", "warp")
+    }
+
+
+@needs_warp
+def test_warp_expert_episodes_end_as_the_jax_ones(both):
+    """Same resets, same expert: both grasp, lift, place and succeed, and the block rises
+    and is squeezed alike (contact details differ at the mm level between the solvers)."""
+    (jax_out, _), (warp_out, _) = both["jax"], both["warp"]
+    assert [OUTCOMES[int(o)] for o in warp_out.outcome] == ["success", "success"]
+    np.testing.assert_array_equal(warp_out.outcome, jax_out.outcome)
+    np.testing.assert_allclose(warp_out.length, jax_out.length, atol=2)
+    mj, mw = jax_out.final.metrics, warp_out.final.metrics
+    np.testing.assert_allclose(mw.max_rise, mj.max_rise, atol=5e-3)
+    assert np.all(np.asarray(mw.lifted))
+    obs_j = np.asarray(jax_out.trace["obs_before"])
+    obs_w = np.asarray(warp_out.trace["obs_before"])
+    # Before the jaws touch the block (the first 24 steps) the two agree to the JAX
+    # implementation's own distance from C MuJoCo there: up to 2.4e-3 in one component of
+    # the flange's rotation at steps 4-10, where Warp stays within 1e-4 of C MuJoCo (below).
+    np.testing.assert_allclose(obs_w[:, :24], obs_j[:, :24], atol=3e-3)
+    # Over the whole episode the flange and the block stay within a centimetre, their
+    # rotations (rot6 components) within 0.05 (the held block turns by up to 1 degree more
+    # or less in the jaws).
+    for part in (OBS_FLANGE_POS, OBS_OBJECT_POS):
+        np.testing.assert_allclose(obs_w[..., part], obs_j[..., part], atol=1e-2)
+    np.testing.assert_allclose(obs_w, obs_j, atol=5e-2)
+
+
+@needs_warp
+def test_warp_matches_c_mujoco_on_the_approach(both):
+    """The Warp expert's first 24 actions replayed by C MuJoCo (float64) with the numpy
+    controller from the same resets: the observations stay within 1e-4 of Warp's (float32),
+    closer than MJX's JAX implementation comes (1e-3 at steps 4-10, measured here)."""
+    out, rngs = both["warp"]
+    env = envs.load("pick_place", gripper=GRIPPERS)
+    obs_warp = np.asarray(out.trace["obs_before"])
+    actions = np.asarray(out.trace["action"])
+    for b in range(2):
+        scene = ref.Scene(env, env.mj_models[b], b)
+        pos, yaw = env.sample_object(rngs[b])
+        d = mujoco.MjData(scene.model)
+        target = ref.reset(scene, d, np.asarray(pos), float(yaw))
+        for t in range(24):
+            arm = ref.arm_state([scene], [d])
+            obs = ref.observe([scene], arm)[0]
+            np.testing.assert_allclose(obs, obs_warp[b, t], atol=1e-4 if t else 1e-5)
+            target = ref.step(scene, d, target, actions[b, t], arm)
+
+
+@needs_warp
+def test_a_full_contact_pool_ends_the_episode_as_a_simulation_error():
+    """Two contact rows a world cannot hold the block resting on the table (four contacts):
+    the first step overflows, and the episode ends as ``sim_error`` instead of running on
+    with contacts dropped."""
+    env = envs.load("pick_place", gripper=["G0"], backend="warp", max_steps=3)
+    env = type(env)(
+        env.robot,
+        env.grippers,
+        env.config,
+        backend="warp",
+        warp_sizes=physics.WarpSizes(contacts=2),
+    )
+    out, _ = _expert(env)
+    assert [OUTCOMES[int(o)] for o in out.outcome] == ["sim_error", "sim_error"]
+    assert np.all(np.asarray(out.length) == 1)

@@ -2,7 +2,7 @@
 
     python -m benchmarks.collect --task T --robot R --gripper G --episodes N --out DIR \
         [--seed S] [--keep-failures] [--tail N] [--batch-size B] [--option KEY=VALUE ...] \
-        [--no-progress] [--format npz|zarr]
+        [--no-progress] [--format npz|zarr] [--backend jax|warp]
 
 Runs N expert episodes as batches of one compiled program, keeps the successful ones (all
 with --keep-failures), each up to its deciding step or, with ``--tail N``, N steps past it
@@ -17,7 +17,8 @@ problem prints one line to stderr and exits with code 2. The last lines printed 
 ``--format zarr`` writes a Diffusion Policy zarr replay buffer instead (``--out NAME.zarr``:
 ``data/obs``, ``data/action``, ``data/qpos``, ``data/qvel``, ``meta/episode_ends``, the meta as
 attributes; `dpadapt_jax.data.save_zarr`), which Diffusion Policy's code and
-``benchmarks.train --data`` both read.
+``benchmarks.train --data`` both read. ``--backend warp`` steps the physics with MJX-Warp
+(`envs.physics`; the meta records the backend).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from benchmarks.common import (
     MAX_EPISODES,
     MAX_SEED,
     OneLineParser,
+    check_backend_flag,
     check_output_dir,
     check_scene,
     parse_task_options,
@@ -65,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument(
+        "--backend", default="jax", help="physics: jax (default) or warp (MJX-Warp, warp extra)"
+    )
+    parser.add_argument(
         "--format",
         default="npz",
         help="npz (a dataset directory; default) or zarr (a Diffusion Policy replay buffer, "
@@ -82,6 +87,7 @@ def validate(args: argparse.Namespace):
     from envs.tasks import make_config
 
     check_scene(args.task, args.robot, args.gripper)
+    check_backend_flag(args.backend)
     check_range("--episodes", args.episodes, 1, MAX_EPISODES, integer=True)
     check_range("--seed", args.seed, 0, MAX_SEED, integer=True)
     if args.batch_size is not None:
@@ -141,7 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     from envs.tasks.outcomes import OUTCOMES
 
     version = code_version()  # of the code that runs, before anything can change the checkout
-    env = load(args.task, robot=args.robot, gripper=args.gripper, config=config)
+    env = load(
+        args.task, robot=args.robot, gripper=args.gripper, config=config, backend=args.backend
+    )
     device = jax.devices()[0].platform
     batch_size = args.batch_size or (CPU_BATCH if device == "cpu" else GPU_BATCH)
     result = collect_demonstrations(
@@ -180,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
             "jax_version": jax.__version__,
             "device": device,
             "batch_size": batch_size,
+            "backend": args.backend,
         }
         write = save_zarr if args.format == "zarr" else save_dataset
         write(

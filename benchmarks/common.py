@@ -240,3 +240,17 @@ def git_sha() -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() or None
+
+
+def check_backend_flag(backend: str) -> None:
+    """``--backend``: a known physics backend, and warp-lang importable for ``warp``
+    (ValueError naming the flag, before anything compiles)."""
+    from envs import physics
+
+    if backend not in physics.BACKENDS:
+        raise ValueError(f"--backend {backend!r} is unknown; known: {', '.join(physics.BACKENDS)}")
+    if backend == "warp" and not physics.warp_available():
+        raise ValueError(
+            '--backend warp needs the warp-lang package: pip install -e ".[warp]" '
+            "(warp-lang 1.18.0, the mujoco-mjx[warp] pin)"
+        )

@@ -44,6 +44,7 @@ from benchmarks.common import (
     MAX_EPISODES,
     MAX_SEED,
     OneLineParser,
+    check_backend_flag,
     check_output_file,
     fail,
     find_factory,
@@ -132,6 +133,7 @@ class Spec:
     external: str = ""
     # --option: the other task config fields given, as sorted (field, value) pairs
     extra_options: tuple = ()
+    backend: str = "jax"  # the physics backend (`envs.physics.BACKENDS`)
 
     def options(self) -> dict:
         """Task config overrides."""
@@ -143,7 +145,10 @@ class Spec:
         from envs.tasks import make_config
 
         config = dataclasses.asdict(make_config(self.task, **self.options()))
-        return {"task": self.task, "robot": self.robot, "task_config": config}
+        out = {"task": self.task, "robot": self.robot, "task_config": config}
+        if self.backend != "jax":  # earlier records, all of the JAX backend, lack the key
+            out["backend"] = self.backend
+        return out
 
 
 def settings_path(csv_path: Path) -> Path:
@@ -183,6 +188,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="any other field of the task's config (VALUE as JSON where it is), e.g. "
         "servo=cubic or, for pour, object_yaw=1.5708; repeat for more",
+    )
+    p.add_argument(
+        "--backend",
+        default="jax",
+        help="physics: jax (MJX's JAX implementation; default) or warp (MJX-Warp; needs the "
+        "warp extra, one device)",
     )
     p.add_argument("--grippers", help=f"comma list of catalogue ids ({', '.join(GRIPPERS)})")
     p.add_argument(
@@ -440,6 +451,7 @@ def check_arguments(args: argparse.Namespace) -> dict:
                 f"--start-pose {v['start_pose']!r} is unknown; known: {', '.join(known)}"
             )
 
+    check_backend_flag(args.backend)
     if v["pad_contact"] is not None and v["pad_contact"] not in PAD_CONTACTS:
         raise ValueError(
             f"--pad-contact {v['pad_contact']!r} is unknown; known: {', '.join(PAD_CONTACTS)}"
@@ -554,6 +566,9 @@ def complete_spec(args: argparse.Namespace, found: dict) -> Spec:
     v = found["values"]
     available = jax.device_count()
     devices = available if args.devices is None else args.devices
+    if args.backend == "warp":  # MJX-Warp's calls are not partitioned across devices
+        devices = 1 if args.devices is None else devices
+        check_range("--devices (with --backend warp)", devices, 1, 1, integer=True)
     check_range("--devices", devices, 1, available, integer=True)
     loaded = tuple(
         (policy, _check_policy(path, v["task"], policy, found["obs_dim"]))
@@ -592,6 +607,7 @@ def complete_spec(args: argparse.Namespace, found: dict) -> Spec:
         loaded=loaded,
         external=external,
         extra_options=found["extra_options"],
+        backend=args.backend,
     )
     _check_existing(spec)
     return spec
@@ -677,6 +693,12 @@ def _check_existing(spec: Spec) -> None:
             ) from err
         from envs.tasks import make_config
 
+        held_backend = json.loads(path.read_text()).get("backend", "jax")
+        if held_backend != spec.backend:
+            raise ValueError(
+                f"--out {str(spec.out)!r} holds cells run with --backend {held_backend}, "
+                f"not {spec.backend}: use another --out"
+            )
         want = json.loads(json.dumps(spec.settings()["task_config"]))
         # A field added after the file was written held its default for those cells.
         default = json.loads(json.dumps(dataclasses.asdict(make_config(spec.task))))
@@ -741,7 +763,9 @@ class _Runner:
 
         self.spec = spec
         self.mesh = sharding.batch_mesh(spec.devices) if spec.devices > 1 else None
-        self.env = envs.load(spec.task, spec.robot, list(spec.grippers), **spec.options())
+        self.env = envs.load(
+            spec.task, spec.robot, list(spec.grippers), backend=spec.backend, **spec.options()
+        )
         read = dict(spec.loaded)  # what validation read, else read now
         paths = dict(spec.checkpoints)
         loaded = {}  # policy -> (config or interface.Policy, params, normalizer)

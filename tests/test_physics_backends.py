@@ -118,3 +118,30 @@ def test_a_full_contact_pool_ends_the_episode_as_a_simulation_error():
     out, _ = _expert(env)
     assert [OUTCOMES[int(o)] for o in out.outcome] == ["sim_error", "sim_error"]
     assert np.all(np.asarray(out.length) == 1)
+
+
+@pytest.mark.parametrize(
+    "entry, argv",
+    [
+        ("sweep", ["--config", "smoke", "--methods", "oracle"]),
+        (
+            "collect",
+            ["--task", "pick_place", "--robot", "franka", "--gripper", "G0", "--episodes", "1"],
+        ),
+    ],
+)
+def test_backend_warp_without_warp_lang_is_refused_before_anything_runs(
+    entry, argv, tmp_path, capsys, monkeypatch
+):
+    import importlib
+
+    monkeypatch.setattr(physics, "warp_available", lambda: False)
+    main = importlib.import_module(f"benchmarks.{entry}").main
+    out = tmp_path / ("sweep.csv" if entry == "sweep" else "data")
+    with pytest.raises(SystemExit) as err:
+        main([*argv, "--backend", "warp", "--out", str(out)])
+    assert err.value.code == 2
+    assert '--backend warp needs the warp-lang package: pip install -e ".[warp]"' in (
+        capsys.readouterr().err
+    )
+    assert list(tmp_path.iterdir()) == []

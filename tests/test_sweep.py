@@ -199,6 +199,7 @@ BAD_INPUT = {
         "max_steps=16 is too short for start_pose='tcp'",
     ),
     "unknown pad contact": (["--pad-contact", "disc"], "--pad-contact 'disc' is unknown; known:"),
+    "unknown backend": (["--backend", "mjx"], "--backend 'mjx' is unknown; known: jax, warp"),
     "unknown config": (["--config", "huge"], "unknown --config 'huge'"),
     "unknown option": (["--option", "colour=red"], "unknown pick_place option(s) ['colour']"),
     "unknown servo": (["--option", "servo=linear"], "servo='linear' is unknown: allowed hold"),

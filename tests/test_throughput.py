@@ -116,6 +116,22 @@ def test_merge_refuses_other_pad_contacts(record, tmp_path, capsys):
     assert out.read_bytes() == before and sorted(tmp_path.iterdir()) == [out]
 
 
+def test_merge_refuses_another_backend(record, tmp_path, capsys, monkeypatch):
+    from envs import physics
+
+    monkeypatch.setattr(physics, "warp_available", lambda: True)  # the check, not the run
+    out = tmp_path / "perf.json"
+    out.write_text(json.dumps(record))
+    before = out.read_bytes()
+    with pytest.raises(SystemExit) as err:
+        tp.main(["--parts", "physics", "--backend", "warp", "--out", str(out), "--merge"])
+    assert err.value.code == 2
+    assert "--backend jax, this run uses warp" in capsys.readouterr().err
+    assert out.read_bytes() == before and sorted(tmp_path.iterdir()) == [out]
+    assert tp.case1_args("box", "warp")[-2:] == ["--backend", "warp"]
+    assert "--backend" not in tp.case1_args("box")
+
+
 def test_edge_pads_reach_the_scene_and_the_sweep():
     plan = tp.validate(tp._parser().parse_args(["--parts", "physics", "--pad-contact", "edge"]))
     names = set(_geom_names(tp.Bench(plan).env_g0.mj_models[0]))
@@ -140,6 +156,7 @@ def _geom_names(model) -> list[str]:
         ["--threaded-batch", "0"],
         ["--policy", "no/such/policy"],
         ["--pad-contact", "sphere"],
+        ["--backend", "mjx"],
         ["--replay-iterations", "0"],
         ["--replay-ls-iterations", "101"],
     ],

@@ -4,7 +4,7 @@
         [--policy DIR] [--steps N] [--parts physics,loop,replay,sequential,threaded,sweep]
         [--sequential-episodes 2] [--threaded-batch 256] [--threads N] [--repeats 2]
         [--pad-contact box|edge] [--no-exhaustive-solver] [--replay-iterations N]
-        [--replay-ls-iterations L]
+        [--replay-ls-iterations L] [--backend jax|warp]
         [--out results/perf/<device>.json] [--merge]
 
 Every argument (and the policy) is checked before anything is compiled; bad input prints
@@ -68,6 +68,9 @@ Parts:
 ``--pad-contact edge`` builds every scene of every part (MJX and C MuJoCo alike, and the
 case-1 sweep) with the edge-capsule pad contacts of `envs.scene.SceneOptions`; the record
 says which (``pad_contact``), and ``--merge`` refuses to mix the two in one file.
+``--backend warp`` steps the MJX parts (physics, loop, replay, the case-1 sweep) with
+MJX-Warp (`envs.physics`; the replay's solver variants are the JAX backend's and are
+skipped); the record says which (``backend``), and ``--merge`` keeps the two apart likewise.
 
 Episodes of the CPU peers run min(max_steps, T) control steps with no outcome checks (see
 `benchmarks.perf.cpu_reference` for what they simplify). Skipped parts are null in the JSON;
@@ -93,7 +96,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import OneLineParser, check_output_file, fail, git_sha
+from benchmarks.common import (
+    OneLineParser,
+    check_backend_flag,
+    check_output_file,
+    fail,
+    git_sha,
+)
 from benchmarks.perf.timing import time_compiled
 from dpadapt_jax.files import write_json
 
@@ -165,6 +174,11 @@ def _parser() -> argparse.ArgumentParser:
         "each pad's lower edge does: fewer contacts)",
     )
     p.add_argument(
+        "--backend",
+        default="jax",
+        help="physics of the MJX parts: jax (default) or warp (MJX-Warp; the warp extra)",
+    )
+    p.add_argument(
         "--exhaustive-solver",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -223,6 +237,7 @@ class Plan:
     repeats: int
     seed: int
     pad_contact: str
+    backend: str
     exhaustive_solver: bool
     replay_iterations: int | None
     replay_ls_iterations: int | None
@@ -250,6 +265,7 @@ def validate(args: argparse.Namespace) -> Plan:
         raise ValueError(
             f"--pad-contact {args.pad_contact!r} is unknown; known: {', '.join(PAD_CONTACTS)}"
         )
+    check_backend_flag(args.backend)
     max_steps = make_config(args.task).max_steps
     for flag, value, low, high in (
         ("--steps", args.steps, 1, 10_000),
@@ -291,6 +307,7 @@ def validate(args: argparse.Namespace) -> Plan:
         repeats=args.repeats,
         seed=args.seed,
         pad_contact=args.pad_contact,
+        backend=args.backend,
         exhaustive_solver=args.exhaustive_solver,
         replay_iterations=args.replay_iterations,
         replay_ls_iterations=args.replay_ls_iterations,
@@ -370,7 +387,10 @@ class Bench:
 
         if grippers not in self._envs:
             self._envs[grippers] = envs.load(
-                self.plan.task, gripper=list(grippers), pad_contact=self.plan.pad_contact
+                self.plan.task,
+                gripper=list(grippers),
+                pad_contact=self.plan.pad_contact,
+                backend=self.plan.backend,
             )
         return self._envs[grippers]
 
@@ -729,7 +749,6 @@ def solver_variant(
     are its own). Nothing else of the model changes."""
     import copy
 
-    import jax
     import jax.numpy as jnp
 
     if tolerance is None and iterations is None and ls_iterations is None:
@@ -744,12 +763,14 @@ def solver_variant(
     if ls_iterations is not None:
         opt["ls_iterations"] = int(ls_iterations)
         name += f"Ls{ls_iterations}"
+    if env.backend != "jax":
+        raise ValueError(f"solver_variant: the JAX backend's solver only, not {env.backend!r}")
     base = type(env)
     twin = copy.copy(env)
     twin.__class__ = type(base.__name__ + name, (base,), {"__module__": __name__})
     model = env.model.replace(opt=env.model.opt.replace(**opt))
     twin.model = model
-    twin._model_leaves, twin._model_treedef = jax.tree_util.tree_flatten(model)
+    twin._models = {**env._models, "jax": env._flat_model(model, env.model_axes)}
     return twin
 
 
@@ -785,10 +806,10 @@ def part_replay(bench: Bench, record: dict) -> None:
     env = bench.env8
     steps = min(plan.steps, t_steps)
     envs_by_solver = {"": env}
-    if plan.exhaustive_solver:
+    if plan.exhaustive_solver and plan.backend == "jax":
         envs_by_solver["_all_iterations"] = exhaustive_solver(env)
     n, ls = plan.replay_iterations, plan.replay_ls_iterations
-    if n is not None or ls is not None:
+    if (n is not None or ls is not None) and plan.backend == "jax":
         suffix = (f"_iter{n}" if n is not None else "") + (f"_ls{ls}" if ls is not None else "")
         envs_by_solver[suffix] = solver_variant(env, iterations=n, ls_iterations=ls)
     for batch in plan.batches:
@@ -1046,15 +1067,20 @@ def part_threaded(bench: Bench, record: dict) -> None:
     )
 
 
-def case1_args(pad_contact: str) -> list[str]:
-    """The case-1 sweep's arguments (with ``--pad-contact`` where it is not the default)."""
-    return CASE1_ARGS + ([] if pad_contact == "box" else ["--pad-contact", pad_contact])
+def case1_args(pad_contact: str, backend: str = "jax") -> list[str]:
+    """The case-1 sweep's arguments (with ``--pad-contact`` and ``--backend`` where they
+    are not the defaults)."""
+    return (
+        CASE1_ARGS
+        + ([] if pad_contact == "box" else ["--pad-contact", pad_contact])
+        + ([] if backend == "jax" else ["--backend", backend])
+    )
 
 
 def part_sweep(bench: Bench, record: dict) -> None:
     import importlib
 
-    args = case1_args(bench.plan.pad_contact)
+    args = case1_args(bench.plan.pad_contact, bench.plan.backend)
     wall = episodes = error = None
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "case1.csv")
@@ -1134,6 +1160,7 @@ def _header(plan: Plan, argv: list[str]) -> dict:
         repeats=plan.repeats,
         seed=plan.seed,
         pad_contact=plan.pad_contact,
+        backend=plan.backend,
         parts=list(plan.parts),
         notes=NOTES,
     )
@@ -1222,6 +1249,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(
                 f"--merge: {str(out)!r} holds {old.get('task')!r} on {old.get('device')!r}, "
                 f"this run is {plan.task!r} on {kind!r}"
+            )
+        if old is not None and old.get("backend", "jax") != plan.backend:
+            raise ValueError(
+                f"--merge: {str(out)!r} was measured with --backend "
+                f"{old.get('backend', 'jax')}, this run uses {plan.backend}: "
+                "write it to another --out"
             )
         if old is not None and old.get("pad_contact", "box") != plan.pad_contact:
             raise ValueError(

@@ -147,14 +147,19 @@ def contact_forces(d: mjx.Data) -> tuple[jax.Array, jax.Array]:
         address = jnp.asarray(impl.contact.efc_address)
         force = impl.efc_force[jnp.maximum(address, 0)]
         return impl.contact.geom, jnp.where(address >= 0, force, 0.0)
+    cid, normal = _normal_rows(impl)
+    return impl.contact__geom[cid], jnp.where(normal, impl.efc__force, 0.0)
+
+
+def _normal_rows(impl) -> tuple[jax.Array, jax.Array]:
+    """(pool index of each constraint row's contact [njmax], whether the row is the first
+    row of a contact [njmax]) of one world's MJX-Warp data."""
     rows = jnp.arange(impl.efc__force.shape[-1])
-    pool = impl.contact__geom.shape[0]
-    cid = jnp.clip(impl.efc__id, 0, max(pool - 1, 0))
+    cid = jnp.clip(impl.efc__id, 0, max(impl.contact__geom.shape[0] - 1, 0))
     contact = jnp.isin(impl.efc__type, _CONTACT_ROWS) & (rows < impl.nefc)
     address = impl.contact__efc_address
     first = (address[:, 0] if address.ndim == 2 else address)[cid] == rows
-    normal = contact & first
-    return impl.contact__geom[cid], jnp.where(normal, impl.efc__force, 0.0)
+    return cid, contact & first
 
 
 def overflow(d: mjx.Data) -> jax.Array:
@@ -163,3 +168,15 @@ def overflow(d: mjx.Data) -> jax.Array:
         return jnp.bool_(False)
     impl = d._impl
     return (jnp.max(impl.nacon) > impl.naconmax) | (impl.nefc > impl.njmax)
+
+
+def active_counts(d: mjx.Data) -> tuple[jax.Array, jax.Array]:
+    """(contacts, constraint rows) one episode's data uses: for the JAX backend the contacts
+    within their margin and the rows with a non-zero Jacobian (of all it allocates); for
+    Warp the contacts holding constraint rows and the world's row count ``nefc``."""
+    impl = d._impl
+    if not is_warp(d):
+        c = impl.contact
+        contacts = jnp.sum(c.dist < c.includemargin)
+        return contacts, jnp.sum(jnp.any(impl.efc_J != 0, axis=-1))
+    return jnp.sum(_normal_rows(impl)[1]), impl.nefc

@@ -12,10 +12,12 @@ margin and the constraint rows with a non-zero Jacobian (the rows the solver wor
 reports both per phase of the expert's path against what is allocated, with the sizes that
 would cover the measured maxima with a margin (`HEADROOM`).
 
-The substeps are the task's own: each control step computes its control with the task's
-controller and runs `mjx.step` ``n_substeps`` times from it, as `Task.step` does, counting
-after each; the next control step starts from `Task.step`'s result. Counts match C MuJoCo's
-``ncon`` and ``nefc`` on the same state (tests/test_contacts.py).
+The substeps are the task's own (`Task.substeps`, servos and all), counted after each; the
+next control step starts from `Task.step`'s result. Counts match C MuJoCo's ``ncon`` and
+``nefc`` on the same state (tests/test_contacts.py). ``--backend warp`` counts what MJX-Warp
+uses (the contacts holding constraint rows, and ``nefc``) with its capacities as shipped
+(`envs.physics.WarpSizes`); ``--option KEY=VALUE`` sets a task config field (e.g.
+``servo=cubic``).
 """
 
 from __future__ import annotations
@@ -53,54 +55,26 @@ def phase_of(task: str, t: int) -> str:
     return "after"
 
 
-def active_counts(d):
-    """(active contacts, active constraint rows) of one mjx.Data (jax impl)."""
-    import jax.numpy as jnp
-
-    impl = d._impl
-    c = impl.contact
-    contacts = jnp.sum(c.dist < c.includemargin)
-    rows = jnp.sum(jnp.any(impl.efc_J != 0, axis=-1))
-    return contacts, rows
-
-
 def counting_program(env, n_steps: int):
-    """jit(vmap) of one episode: [T, n_substeps] active contacts and rows."""
+    """jit(vmap) of one episode: [T, n_substeps] active contacts and rows
+    (`envs.physics.active_counts` of every substep of `Task.substeps`)."""
     import jax
-    from mujoco import mjx
 
-    from envs.controller import control
-    from envs.tasks.base import ACT_WIDTH
+    from envs.batching import batched
+    from envs.physics import active_counts
 
     def episode(rng, config):
         state = env.reset(rng, config)
 
         def control_step(state, _):
-            m = env.model_at(state.config)
             action = env.expert(state)
-            ctrl, _ = control(
-                m,
-                state.data,
-                env.idx,
-                state.ctrl,
-                action[:6],
-                action[ACT_WIDTH],
-                env.controller_config,
-            )
-
-            def substep(d, _):
-                d = mjx.step(m, d)
-                return d, active_counts(d)
-
-            _, counts = jax.lax.scan(
-                substep, state.data.replace(ctrl=ctrl), None, length=env.n_substeps
-            )
+            counts = env.substeps(state, action, probe=active_counts)[-1]
             return env.step(state, action), (counts, state.done)
 
         _, (counts, done) = jax.lax.scan(control_step, state, None, length=n_steps)
         return counts[0], counts[1], done
 
-    return jax.jit(jax.vmap(episode))
+    return jax.jit(batched(episode))
 
 
 def summarize(task, contacts, rows, done) -> dict:
@@ -139,11 +113,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--grippers", default="G0,G1,G2,G3,G4,G5")
     p.add_argument("--episodes", type=int, default=4, help="episodes per gripper")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", default="jax", help="jax (default) or warp")
+    p.add_argument(
+        "--option", action="append", default=[], metavar="KEY=VALUE", help="task config field"
+    )
     p.add_argument("--out", required=True, help="JSON path")
     args = p.parse_args(argv)
     try:
-        from benchmarks.common import check_scene
+        from benchmarks.common import check_backend_flag, check_scene, parse_task_options
         from envs.checks import check_range
+        from envs.tasks import make_config
 
         grippers = [g.strip() for g in args.grippers.split(",") if g.strip()]
         if not grippers:
@@ -151,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
         for g in grippers:
             check_scene(args.task, args.robot, g)
         check_range("--episodes", args.episodes, 1, 4096, integer=True)
+        check_backend_flag(args.backend)
+        options = parse_task_options("--option", args.option)
+        make_config(args.task, **options)  # bad fields now, not after a compile
         out = Path(args.out)
         if out.suffix != ".json":
             raise ValueError(f"--out {args.out!r}: expected a path ending in .json")
@@ -164,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     from dpadapt_jax.files import write_json
     from envs.unroll import episode_keys
 
-    env = envs.load(args.task, args.robot, grippers)
+    env = envs.load(args.task, args.robot, grippers, backend=args.backend, **options)
     n = len(grippers) * args.episodes
     configs = np.repeat(np.arange(len(grippers), dtype=np.int32), args.episodes)
     keys = episode_keys(args.seed, 0, args.episodes)
@@ -174,10 +156,13 @@ def main(argv: list[str] | None = None) -> int:
     contacts, rows, done = counting_program(env, env.max_steps)(keys, configs)
     jax.block_until_ready(contacts)
     wall = time.perf_counter() - t0
-    allocated = {
-        "contacts": int(env.init_data._impl.contact.dist.shape[-1]),
-        "rows": int(env.init_data._impl.efc_J.shape[-2]),
-    }
+    if args.backend == "warp":
+        allocated = {"contacts": env.warp_sizes.contacts, "rows": env.warp_sizes.rows}
+    else:
+        allocated = {
+            "contacts": int(env.init_data._impl.contact.dist.shape[-1]),
+            "rows": int(env.init_data._impl.efc_J.shape[-2]),
+        }
     per_gripper = {}
     for i, g in enumerate(grippers):
         sel = configs == i
@@ -188,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "task": args.task,
         "robot": args.robot,
+        "backend": args.backend,
+        "options": options,
         "grippers": grippers,
         "episodes_per_gripper": args.episodes,
         "allocated_per_world": allocated,

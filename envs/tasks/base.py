@@ -409,12 +409,13 @@ class Task:
         calm = jnp.max(jnp.abs(d.qvel)) < oc.DIVERGENCE_SPEED
         return finite & calm & ~physics.overflow(d)
 
-    def step(self, state: State, action: jax.Array, freeze: bool = True) -> State:
-        """One control step (0.1 s) of one episode; decided episodes stay frozen.
+    def substeps(self, state: State, action: jax.Array, probe=None) -> tuple:
+        """The physics of one control step: the controller, then ``n_substeps`` physics steps.
 
-        With ``freeze=False`` (a Python or a traced bool) a decided episode's physics runs
-        on; its outcome and metrics stay latched (demonstrations that show what follows the
-        deciding step).
+        Returns (data after the last substep, the controller's next state, the largest
+        gripper-vs-surface force and object speed over the substeps, and ``probe(d)`` of every
+        substep's data stacked [n_substeps, ...], or None without ``probe``). `step` builds
+        on it; measurement tools (`benchmarks.perf.contacts`) probe it.
         """
         m = self.physics_model_at(state.config)
         d = state.data
@@ -440,15 +441,27 @@ class Task:
             d = mjx.step(m, d)
             force = jnp.maximum(force, self.surface_force(d))
             speed = jnp.maximum(speed, jnp.linalg.norm(d.qvel[dof : dof + 3]))
-            return (d, force, speed), None
+            return (d, force, speed), (None if probe is None else probe(d))
 
         zero = jnp.float32(0.0)
-        (new_d, surface_force, object_speed), _ = jax.lax.scan(
+        (new_d, surface_force, object_speed), probed = jax.lax.scan(
             substep,
             (d.replace(ctrl=ctrl), zero, zero),
             ctrls if cubic else None,
             length=self.n_substeps,
         )
+        return new_d, ctrl_state, surface_force, object_speed, probed
+
+    def step(self, state: State, action: jax.Array, freeze: bool = True) -> State:
+        """One control step (0.1 s) of one episode; decided episodes stay frozen.
+
+        With ``freeze=False`` (a Python or a traced bool) a decided episode's physics runs
+        on; its outcome and metrics stay latched (demonstrations that show what follows the
+        deciding step).
+        """
+        d = state.data
+        new_d, ctrl_state, surface_force, object_speed, _ = self.substeps(state, action)
+        dof = self.object_dof
         healthy = self._healthy(new_d) & (object_speed < oc.MAX_OBJECT_SPEED)
         frozen = state.done
         keep_old = (frozen & freeze) | ~healthy

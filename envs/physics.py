@@ -70,12 +70,17 @@ def warp_available() -> bool:
 
 
 def require_warp() -> None:
-    """A RuntimeError with the install command unless the Warp backend can run."""
+    """A RuntimeError with the install command unless the Warp backend can run; else Warp is
+    told to keep quiet (no line per kernel module it loads)."""
     if not warp_available():
         raise RuntimeError(
             "backend='warp' needs the warp-lang package (MJX's Warp implementation): "
             'pip install -e ".[warp]"  (warp-lang 1.18.0, the mujoco-mjx[warp] pin)'
         )
+    import warp
+
+    warp.config.quiet = True
+    warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
 
 
 def batch_size() -> int:
@@ -104,6 +109,18 @@ class WarpSizes:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name}={value!r}: allowed integers >= 1")
+
+
+def quiet_solver_limits(model: mjx.Model) -> mjx.Model:
+    """MJX-Warp ``model`` that no longer prints when the constraint solver or its line search
+    stops at its iteration limit (the scenes' fixed 5 and 8, which the JAX backend runs as
+    silently); overflows of the contact and constraint capacities still print."""
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    impl = model.opt._impl
+    limits = int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    quiet = impl.replace(warn_overflow=int(impl.warn_overflow) & ~limits)
+    return model.replace(opt=model.opt.replace(_impl=quiet))
 
 
 def is_warp(d: mjx.Data) -> bool:

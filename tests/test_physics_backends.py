@@ -145,3 +145,36 @@ def test_backend_warp_without_warp_lang_is_refused_before_anything_runs(
         capsys.readouterr().err
     )
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--episodes", "0"], "--episodes"),
+        (["--grippers", "G9"], "G9"),
+        (["--option", "colour=red"], "colour"),
+        (["--early", "1000"], "--early"),
+    ],
+)
+def test_the_side_by_side_tool_checks_its_input_first(argv, message, tmp_path, capsys):
+    from benchmarks.perf import backends
+
+    out = tmp_path / "b.json"
+    with pytest.raises(SystemExit) as err:
+        backends.main([*argv, "--out", str(out)])
+    assert err.value.code == 2
+    err_text = capsys.readouterr().err
+    assert message in err_text and len(err_text.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_the_side_by_side_tool_refuses_a_foreign_record(tmp_path, capsys, monkeypatch):
+    from benchmarks.perf import backends
+
+    monkeypatch.setattr(physics, "warp_available", lambda: True)
+    out = tmp_path / "b.json"
+    out.write_text('{"rows": []}')
+    with pytest.raises(SystemExit):
+        backends.main(["--out", str(out)])
+    assert "is not a benchmarks.perf.backends record" in capsys.readouterr().err
+    assert out.read_text() == '{"rows": []}'

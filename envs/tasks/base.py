@@ -199,7 +199,8 @@ class Task:
         self.model, self.model_axes = batch_models(self.mj_models)
         self._models = {"jax": self._flat_model(self.model, self.model_axes)}
         if self.backend == "warp":
-            self._models["warp"] = self._flat_model(*batch_models(self.mj_models, impl="warp"))
+            model, axes = batch_models(self.mj_models, impl="warp")
+            self._models["warp"] = self._flat_model(physics.quiet_solver_limits(model), axes)
         self.idx = ArmIndex.from_model(self.mj_models[0])
         self.ids = self.idx.ids
         m0 = self.mj_models[0]

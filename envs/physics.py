@@ -98,7 +98,9 @@ class WarpSizes:
     contacts: contact rows a world may use (``naconmax`` = contacts x worlds);
     rows: constraint rows a world may use (``njmax``). The defaults are 1.5 times the most
     that `benchmarks.perf.contacts` counted in any phase of the pick-and-place expert on
-    Franka G0-G5 (14 contacts, 43 rows: `results/perf/contacts_cpu.json`), rounded up.
+    Franka G0-G5 (14 contacts, 43 rows: `results/perf/contacts_cpu.json`), rounded up; they
+    also hold push and the Kuka's pick-and-place (12 and 37). A task may set its own
+    (`Task.warp_sizes_default`: pour's are 24 and 74, for the Kuka's 16 and 49).
     """
 
     contacts: int = 21

@@ -167,6 +167,9 @@ class Task:
     adapts_rotation: ClassVar[bool] = False
     # What the config's ``start_pose`` accepts (push adds its grasped start).
     start_poses: ClassVar[tuple[str, ...]] = START_POSES
+    # MJX-Warp's capacities a world (`envs.physics.WarpSizes`: 1.5 x the counts of
+    # `benchmarks.perf.contacts` on the task's scenes, results/perf/contacts_*.json).
+    warp_sizes_default: ClassVar[physics.WarpSizes] = physics.WarpSizes()
 
     def __init__(
         self,
@@ -180,7 +183,7 @@ class Task:
         self.backend = physics.check_backend(backend)
         if warp_sizes is not None and not isinstance(warp_sizes, physics.WarpSizes):
             raise ValueError(f"warp_sizes={warp_sizes!r} must be an envs.physics.WarpSizes")
-        self.warp_sizes = warp_sizes or physics.WarpSizes()
+        self.warp_sizes = warp_sizes or self.warp_sizes_default
         if self.backend == "warp":
             physics.require_warp()
         self.robot = get_robot(robot)

@@ -26,7 +26,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from envs import props
+from envs import physics, props
 from envs.checks import check_range
 from envs.controller import check_servo
 from envs.geometry import tilt_angle
@@ -123,6 +123,9 @@ def default_config() -> PourConfig:
 class Pour(Task):
     name = "pour"
     has_cup = True
+    # The Kuka's pour uses up to 16 contacts and 49 rows a world (results/perf/
+    # contacts_pour_kuka_cpu.json), more than pick-and-place's 14 and 43.
+    warp_sizes_default = physics.WarpSizes(contacts=24, rows=74)
     objects = ("teapot",)
     adapts_rotation = True
 

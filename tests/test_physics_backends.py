@@ -178,3 +178,30 @@ def test_the_side_by_side_tool_refuses_a_foreign_record(tmp_path, capsys, monkey
         backends.main(["--out", str(out)])
     assert "is not a benchmarks.perf.backends record" in capsys.readouterr().err
     assert out.read_text() == '{"rows": []}'
+
+
+@needs_warp
+def test_warp_follows_converged_c_mujoco_on_the_kukas_marginal_lift():
+    """The Kuka's pick-and-place lift (G5, 22 cm platform) is a marginal grip: under Warp the
+    block slides along the pads and is thrown out at step 36. C MuJoCo with its solver
+    converged (100 / 50 iterations instead of the scenes' 5 / 8), replaying Warp's actions
+    from the same reset, does the same to a few mm. (The JAX backend holds this block in a
+    batch of 2 or 4 episodes and throws it at step 44 alone: docs/design.md, section 11.)"""
+    env_w = envs.load("pick_place", "kuka", ["G5"], backend="warp", platform_h=0.22)
+    out, rngs = _expert(env_w, 1)
+    assert OUTCOMES[int(out.outcome[0])] == "missed_grasp" and int(out.length[0]) == 37
+    obs_w = np.asarray(out.trace["obs_before"])[0]
+    actions = np.asarray(out.trace["action"])[0]
+    env = envs.load("pick_place", "kuka", ["G5"], platform_h=0.22)
+    scene = ref.Scene(env, env.mj_models[0], 0)
+    scene.model.opt.iterations, scene.model.opt.ls_iterations = 100, 50
+    pos, yaw = env.sample_object(rngs[0])
+    d = mujoco.MjData(scene.model)
+    target = ref.reset(scene, d, np.asarray(pos), float(yaw))
+    for t in range(37):
+        arm = ref.arm_state([scene], [d])
+        obs = ref.observe([scene], arm)[0]
+        np.testing.assert_allclose(obs[OBS_OBJECT_POS], obs_w[t, OBS_OBJECT_POS], atol=5e-3)
+        target = ref.step(scene, d, target, actions[t], arm)
+    # By step 36 the block had slid 2.7 cm along x in both.
+    assert obs_w[36, OBS_OBJECT_POS][0] - obs_w[30, OBS_OBJECT_POS][0] > 0.02

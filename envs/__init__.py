@@ -29,8 +29,8 @@ if "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", "") and tup
 import contextlib as _contextlib
 import io as _io
 
-# mujoco.mjx prints "Failed to import warp" to stdout when the optional MJX-Warp backend is
-# absent (it is not used here); keep that out of the entry points' output.
+# mujoco.mjx prints "Failed to import warp" to stdout when warp-lang, which only the optional
+# Warp backend needs (`envs.physics`), is absent; keep that out of the entry points' output.
 with _contextlib.redirect_stdout(_io.StringIO()):
     from mujoco import mjx as _mjx  # noqa: F401
 

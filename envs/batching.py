@@ -227,6 +227,20 @@ def batched(fn: Callable, in_axes: int | None | tuple = 0, *, mode: str | None =
     return wrapped
 
 
+def model_picker(model: mjx.Model, axes: mjx.Model) -> Callable[[Any], mjx.Model]:
+    """``pick(config)``: the model of configuration ``config`` (a traced int is fine) from a
+    batched model and its ``in_axes`` (`batch_models`)."""
+    leaves, treedef = jax.tree_util.tree_flatten(model)
+    flat_axes = jax.tree_util.tree_flatten(axes, is_leaf=lambda x: x is None)[0]
+
+    def pick(config) -> mjx.Model:
+        pairs = zip(leaves, flat_axes, strict=True)
+        picked = [leaf if ax is None else leaf[config] for leaf, ax in pairs]
+        return jax.tree_util.tree_unflatten(treedef, picked)
+
+    return pick
+
+
 def initial_data(models: Sequence[mujoco.MjModel], key: int | str = "home") -> mjx.Data:
     """Per-model data at keyframe ``key`` after `mj_forward`, stacked on axis 0 [G, ...]."""
     ds = []

@@ -763,6 +763,8 @@ def solver_variant(
     if ls_iterations is not None:
         opt["ls_iterations"] = int(ls_iterations)
         name += f"Ls{ls_iterations}"
+    from envs.batching import model_picker
+
     if env.backend != "jax":
         raise ValueError(f"solver_variant: the JAX backend's solver only, not {env.backend!r}")
     base = type(env)
@@ -770,7 +772,7 @@ def solver_variant(
     twin.__class__ = type(base.__name__ + name, (base,), {"__module__": __name__})
     model = env.model.replace(opt=env.model.opt.replace(**opt))
     twin.model = model
-    twin._models = {**env._models, "jax": env._flat_model(model, env.model_axes)}
+    twin._models = {**env._models, "jax": model_picker(model, env.model_axes)}
     return twin
 
 

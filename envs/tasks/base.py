@@ -31,7 +31,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs import physics
-from envs.batching import batch_models, batched, initial_data
+from envs.batching import batch_models, batched, initial_data, model_picker
 from envs.controller import (
     ArmIndex,
     ControllerConfig,
@@ -200,10 +200,10 @@ class Task:
             for g in self.grippers
         ]
         self.model, self.model_axes = batch_models(self.mj_models)
-        self._models = {"jax": self._flat_model(self.model, self.model_axes)}
+        self._models = {"jax": model_picker(self.model, self.model_axes)}  # impl -> picker
         if self.backend == "warp":
             model, axes = batch_models(self.mj_models, impl="warp")
-            self._models["warp"] = self._flat_model(physics.quiet_solver_limits(model), axes)
+            self._models["warp"] = model_picker(physics.quiet_solver_limits(model), axes)
         self.idx = ArmIndex.from_model(self.mj_models[0])
         self.ids = self.idx.ids
         m0 = self.mj_models[0]
@@ -302,28 +302,15 @@ class Task:
 
     # -- batch helpers ------------------------------------------------------------------
 
-    @staticmethod
-    def _flat_model(model: mjx.Model, axes: mjx.Model) -> tuple:
-        leaves, treedef = jax.tree_util.tree_flatten(model)
-        flat_axes = jax.tree_util.tree_flatten(axes, is_leaf=lambda x: x is None)[0]
-        return leaves, flat_axes, treedef
-
-    def _model(self, impl: str, config: jax.Array) -> mjx.Model:
-        leaves, axes, treedef = self._models[impl]
-        picked = [
-            leaf if ax is None else leaf[config] for leaf, ax in zip(leaves, axes, strict=True)
-        ]
-        return jax.tree_util.tree_unflatten(treedef, picked)
-
     def model_at(self, config: jax.Array) -> mjx.Model:
         """The JAX-implementation `mjx.Model` of gripper ``config`` (a traced int is fine):
         kinematics, ray casting and cameras, whatever the physics backend."""
-        return self._model("jax", config)
+        return self._models["jax"](config)
 
     def physics_model_at(self, config: jax.Array) -> mjx.Model:
         """The model of gripper ``config`` that the physics backend steps (`model_at` for
         ``jax``; MJX-Warp's for ``warp``)."""
-        return self._model(self.backend, config)
+        return self._models[self.backend](config)
 
     def view_data(self, state: State) -> mjx.Data:
         """JAX-implementation data of the episode's scene for what reads only the poses that

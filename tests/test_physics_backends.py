@@ -93,13 +93,9 @@ def test_warp_matches_c_mujoco_on_the_approach(both):
     for b in range(2):
         scene = ref.Scene(env, env.mj_models[b], b)
         pos, yaw = env.sample_object(rngs[b])
-        d = mujoco.MjData(scene.model)
-        target = ref.reset(scene, d, np.asarray(pos), float(yaw))
-        for t in range(24):
-            arm = ref.arm_state([scene], [d])
-            obs = ref.observe([scene], arm)[0]
-            np.testing.assert_allclose(obs, obs_warp[b, t], atol=1e-4 if t else 1e-5)
-            target = ref.step(scene, d, target, actions[b, t], arm)
+        obs = ref.replay(scene, mujoco.MjData(scene.model), pos, yaw, actions[b, :24])
+        np.testing.assert_allclose(obs[0], obs_warp[b, 0], atol=1e-5)
+        np.testing.assert_allclose(obs[1:], obs_warp[b, 1:24], atol=1e-4)
 
 
 @needs_warp
@@ -196,12 +192,7 @@ def test_warp_follows_converged_c_mujoco_on_the_kukas_marginal_lift():
     scene = ref.Scene(env, env.mj_models[0], 0)
     scene.model.opt.iterations, scene.model.opt.ls_iterations = 100, 50
     pos, yaw = env.sample_object(rngs[0])
-    d = mujoco.MjData(scene.model)
-    target = ref.reset(scene, d, np.asarray(pos), float(yaw))
-    for t in range(37):
-        arm = ref.arm_state([scene], [d])
-        obs = ref.observe([scene], arm)[0]
-        np.testing.assert_allclose(obs[OBS_OBJECT_POS], obs_w[t, OBS_OBJECT_POS], atol=5e-3)
-        target = ref.step(scene, d, target, actions[t], arm)
+    obs = ref.replay(scene, mujoco.MjData(scene.model), pos, yaw, actions[:37])
+    np.testing.assert_allclose(obs[:, OBS_OBJECT_POS], obs_w[:37, OBS_OBJECT_POS], atol=5e-3)
     # By step 36 the block had slid 2.7 cm along x in both.
     assert obs_w[36, OBS_OBJECT_POS][0] - obs_w[30, OBS_OBJECT_POS][0] > 0.02

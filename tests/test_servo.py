@@ -117,10 +117,6 @@ def test_cubic_servos_match_c_mujoco(kuka_pour):
     for b in range(2):
         scene = ref.Scene(env, env.mj_models[b], b)
         pos, yaw = env.sample_object(rngs[b])
-        d = mujoco.MjData(scene.model)
-        target = ref.reset(scene, d, np.asarray(pos), float(yaw))
-        for t in range(24):
-            arm = ref.arm_state([scene], [d])
-            obs = ref.observe([scene], arm)[0]
-            np.testing.assert_allclose(obs, obs_mjx[b, t], atol=1e-3 if t else 1e-5)
-            target = ref.step(scene, d, target, actions[b, t], arm)
+        obs = ref.replay(scene, mujoco.MjData(scene.model), pos, yaw, actions[b, :24])
+        np.testing.assert_allclose(obs[0], obs_mjx[b, 0], atol=1e-5)
+        np.testing.assert_allclose(obs[1:], obs_mjx[b, 1:24], atol=1e-3)

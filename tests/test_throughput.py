@@ -105,18 +105,16 @@ def test_record_has_every_measure(record):
     assert record["pad_contact"] == "box"
 
 
-def test_merge_refuses_other_pad_contacts(record, tmp_path, capsys):
-    out = tmp_path / "perf.json"
-    out.write_text(json.dumps(record))
-    before = out.read_bytes()
-    with pytest.raises(SystemExit) as err:
-        tp.main(["--parts", "physics", "--pad-contact", "edge", "--out", str(out), "--merge"])
-    assert err.value.code == 2
-    assert "--pad-contact box" in capsys.readouterr().err
-    assert out.read_bytes() == before and sorted(tmp_path.iterdir()) == [out]
-
-
-def test_merge_refuses_another_backend(record, tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--pad-contact", "edge"], "--pad-contact box"),
+        (["--backend", "warp"], "--backend jax, this run uses warp"),
+    ],
+)
+def test_merge_refuses_another_scene_or_backend(
+    record, tmp_path, capsys, monkeypatch, flags, message
+):
     from envs import physics
 
     monkeypatch.setattr(physics, "warp_available", lambda: True)  # the check, not the run
@@ -124,10 +122,13 @@ def test_merge_refuses_another_backend(record, tmp_path, capsys, monkeypatch):
     out.write_text(json.dumps(record))
     before = out.read_bytes()
     with pytest.raises(SystemExit) as err:
-        tp.main(["--parts", "physics", "--backend", "warp", "--out", str(out), "--merge"])
+        tp.main(["--parts", "physics", *flags, "--out", str(out), "--merge"])
     assert err.value.code == 2
-    assert "--backend jax, this run uses warp" in capsys.readouterr().err
+    assert message in capsys.readouterr().err
     assert out.read_bytes() == before and sorted(tmp_path.iterdir()) == [out]
+
+
+def test_the_case1_sweep_takes_the_backend():
     assert tp.case1_args("box", "warp")[-2:] == ["--backend", "warp"]
     assert "--backend" not in tp.case1_args("box")
 
@@ -227,12 +228,9 @@ def test_reference_matches_mjx(record):
     for b in range(BATCH):
         pos, yaw = env.sample_object(rngs[b])
         d = mujoco.MjData(scene.model)
-        target = ref.reset(scene, d, np.asarray(pos), float(yaw))
-        for t in range(STEPS):
-            arm = ref.arm_state([scene], [d])
-            obs = ref.observe([scene], arm)[0]
-            np.testing.assert_allclose(obs, obs_mjx[b, t], atol=1e-3 if t else 1e-5)
-            target = ref.step(scene, d, target, actions[b, t], arm)
+        obs = ref.replay(scene, d, pos, yaw, actions[b, :STEPS])
+        np.testing.assert_allclose(obs[0], obs_mjx[b, 0], atol=1e-5)
+        np.testing.assert_allclose(obs[1:], obs_mjx[b, 1:STEPS], atol=1e-3)
         np.testing.assert_allclose(d.qpos, qpos_mjx[b], atol=1e-3)
 
 

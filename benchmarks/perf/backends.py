@@ -70,6 +70,7 @@ def validate(args) -> dict:
     if out.suffix != ".json":
         raise ValueError(f"--out {args.out!r}: expected a path ending in .json")
     check_output_file("--out", out)
+    record = {"scenes": []}
     if out.exists():
         import json
 
@@ -78,7 +79,7 @@ def validate(args) -> dict:
             assert isinstance(record["scenes"], list)
         except (ValueError, KeyError, TypeError, AssertionError):
             raise ValueError(f"--out {args.out!r} is not a {PROG} record") from None
-    return {"grippers": grippers, "options": options, "out": out}
+    return {"grippers": grippers, "options": options, "out": out, "record": record}
 
 
 def run_backend(task, robot, grippers, options, backend, episodes, seed, repeats) -> dict:
@@ -183,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         "jax_version": jax.__version__,
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    record = json.loads(out.read_text()) if out.exists() else {"scenes": []}
+    record = found["record"]
     key = (args.task, args.robot, grippers, options)
     record["scenes"] = [
         s for s in record["scenes"] if (s["task"], s["robot"], s["grippers"], s["options"]) != key

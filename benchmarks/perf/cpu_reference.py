@@ -338,3 +338,17 @@ def step(
         ctrl, target = servo_controls(s, target, ctrl)
     substeps(s, d, ctrl)
     return target
+
+
+def replay(
+    s: Scene, d: mujoco.MjData, object_pos, object_yaw: float, actions: np.ndarray
+) -> np.ndarray:
+    """One episode's actions [T, 7] from `reset` with the given object pose: the observation
+    before each action [T, Do]; ``d`` holds the state after the last one."""
+    target = reset(s, d, np.asarray(object_pos), float(object_yaw))
+    rows = []
+    for action in actions:
+        arm = arm_state([s], [d])
+        rows.append(observe([s], arm)[0])
+        target = step(s, d, target, action, arm)
+    return np.stack(rows)

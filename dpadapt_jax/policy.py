@@ -13,7 +13,6 @@ DP3's encoder for a point-cloud policy) and `FlaxBC` (level 1, an actor: one MLP
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any, ClassVar
 
 import flax.linen as nn
@@ -28,6 +27,7 @@ from dpadapt_jax.diffusion import Hook, cosine_schedule, ddim_sample
 from dpadapt_jax.dp3 import PointCloudCondition
 from dpadapt_jax.ggcnn import init_ggcnn
 from dpadapt_jax.unet import ConditionalUnet1D
+from envs import INIT_COMPILER_OPTIONS
 
 
 def make_model(config: PolicyConfig) -> nn.Module:
@@ -53,12 +53,21 @@ def make_encoder(config: PolicyConfig) -> PointCloudCondition:
     )
 
 
-@functools.partial(jax.jit, static_argnums=0)
 def init_params(config: PolicyConfig, key: jax.Array) -> Any:
-    """Fresh parameters (a pytree of float32 arrays); jitted, as eager flax init dispatches
-    (and compiles) op by op. A point-cloud policy's are ``{"network": ..., "encoder": ...}``
-    (the denoiser or MLP, and DP3's encoder, trained together); with a grasp map also
-    ``"grasp"``, its GG-CNN (`dpadapt_jax.ggcnn`), which training loads and keeps frozen."""
+    """Fresh parameters (a pytree of float32 arrays). A point-cloud policy's are
+    ``{"network": ..., "encoder": ...}`` (the denoiser or MLP, and DP3's encoder, trained
+    together); with a grasp map also ``"grasp"``, its GG-CNN (`dpadapt_jax.ggcnn`), which
+    training loads and keeps frozen.
+
+    Called on a concrete key it runs one compiled program (eager flax init dispatches, and
+    compiles, op by op) with `envs.INIT_COMPILER_OPTIONS`; inside a traced function it is
+    part of that function's program (XLA takes compiler options at the top level only)."""
+    if isinstance(key, jax.core.Tracer):
+        return _fresh_params(config, key)
+    return _init_params_program(config, key)
+
+
+def _fresh_params(config: PolicyConfig, key: jax.Array) -> Any:
     cond = jnp.zeros((1, config.obs_cond_dim), jnp.float32)
     model = make_model(config)
     k_net, k_enc = jax.random.split(key) if config.vision is not None else (key, None)
@@ -77,6 +86,11 @@ def init_params(config: PolicyConfig, key: jax.Array) -> Any:
     if v.grasp_map is not None:
         params["grasp"] = init_ggcnn(v.grasp_map, jax.random.fold_in(key, 2))
     return params
+
+
+_init_params_program = jax.jit(
+    _fresh_params, static_argnums=0, compiler_options=INIT_COMPILER_OPTIONS
+)
 
 
 def grasp_params(config: PolicyConfig, params: Any) -> Any:

@@ -103,14 +103,18 @@ def _keys(config: TrainConfig) -> tuple[jax.Array, jax.Array]:
     return init_key, train_key
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
 def make_train_state(policy_config: PolicyConfig, train_config: TrainConfig) -> TrainState:
-    """Step 0: freshly initialized params (from the seed), EMA = params, fresh AdamW state."""
-    params = init_params(policy_config, _keys(train_config)[0])
+    """Step 0: freshly initialized params (from the seed, `init_params`), EMA = params, fresh
+    AdamW state. Traceable (``jax.eval_shape`` of it gives a checkpoint's target)."""
+    return _step_zero(train_config, init_params(policy_config, _keys(train_config)[0]))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _step_zero(train_config: TrainConfig, params: Any) -> TrainState:
     return TrainState(
         step=jnp.zeros((), jnp.int32),
         params=params,
-        # jit outputs never alias, so the step may donate both params and ema_params.
+        # EMA a copy (its own buffers), so the step may donate both params and ema_params.
         ema_params=jax.tree.map(jnp.copy, params),
         opt_state=make_optimizer(train_config).init(params),
     )

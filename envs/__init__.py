@@ -39,7 +39,19 @@ from envs.robots import ROBOTS, RobotSpec, dh_flange_pose, get_robot
 from envs.scene import OBJECTS, TASKS, SceneOptions, make_model, scene_ids
 from envs.tasks import ALL_TASKS, OUTCOMES, load
 
+# The compiler options (``jax.jit(..., compiler_options=...)``) of programs without physics
+# that are mostly random-number generation, such as a network's parameter initialization:
+# the fusion emitters back on for them alone. The small policy's initialization compiles in
+# 7.6 s with them against 15 s without (2-core CPU, jaxlib 0.10.2), to the same bits; a
+# training step compiles alike and runs 15% slower, so it keeps the process's setting.
+INIT_COMPILER_OPTIONS = (
+    {"xla_cpu_use_fusion_emitters": True}
+    if tuple(int(p) for p in _jaxlib_version.split(".")[:2]) < (0, 11)
+    else None
+)
+
 __all__ = [
+    "INIT_COMPILER_OPTIONS",
     "ALL_TASKS",
     "BASE_GRIPPER",
     "GRIPPERS",

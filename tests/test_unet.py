@@ -39,7 +39,7 @@ def test_output_shape_for_two_and_three_levels():
     out = APPLY(init_params(CONFIG, jax.random.key(1)), x, t, cond)
     assert out.shape == (B, CONFIG.horizon, CONFIG.action_dim) and out.dtype == jnp.float32
     three = CONFIG.replace(down_dims=(16, 16, 32))
-    params3 = jax.eval_shape(init_params, three, jax.random.key(1))  # shapes only: no compile
+    params3 = jax.eval_shape(lambda k: init_params(three, k), jax.random.key(1))  # no compile
     out3 = jax.eval_shape(make_model(three).apply, params3, x, 3, cond)  # scalar t broadcasts
     assert out3.shape == (B, CONFIG.horizon, CONFIG.action_dim)
 

@@ -13,21 +13,11 @@ place before JAX creates its CPU backend; it has no effect on GPU. jaxlib 0.11 n
 knows the flag (an unknown XLA flag aborts the process), so it is only added for jaxlib < 0.11.
 """
 
-import os as _os
-
-# jaxlib 0.10.x has the flag; 0.11.2 (the GPU hosts') aborts the process on an unknown XLA
-# flag ("Unknown flag in XLA_FLAGS"), so it is added only where it exists.
-from jaxlib.version import __version__ as _jaxlib_version
-
-if "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", "") and tuple(
-    int(p) for p in _jaxlib_version.split(".")[:2]
-) < (0, 11):
-    _os.environ["XLA_FLAGS"] = (
-        _os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
-    ).strip()
-
 import contextlib as _contextlib
 import io as _io
+
+# First: it sets XLA_FLAGS, which must be in place before JAX creates its CPU backend.
+from envs.xla_flags import INIT_COMPILER_OPTIONS  # isort: skip
 
 # mujoco.mjx prints "Failed to import warp" to stdout when warp-lang, which only the optional
 # Warp backend needs (`envs.physics`), is absent; keep that out of the entry points' output.
@@ -38,17 +28,6 @@ from envs.grippers import BASE_GRIPPER, GRIPPERS, GripperSpec, get_gripper
 from envs.robots import ROBOTS, RobotSpec, dh_flange_pose, get_robot
 from envs.scene import OBJECTS, TASKS, SceneOptions, make_model, scene_ids
 from envs.tasks import ALL_TASKS, OUTCOMES, load
-
-# The compiler options (``jax.jit(..., compiler_options=...)``) of programs without physics
-# that are mostly random-number generation, such as a network's parameter initialization:
-# the fusion emitters back on for them alone. The small policy's initialization compiles in
-# 7.6 s with them against 15 s without (2-core CPU, jaxlib 0.10.2), to the same bits; a
-# training step compiles alike and runs 15% slower, so it keeps the process's setting.
-INIT_COMPILER_OPTIONS = (
-    {"xla_cpu_use_fusion_emitters": True}
-    if tuple(int(p) for p in _jaxlib_version.split(".")[:2]) < (0, 11)
-    else None
-)
 
 __all__ = [
     "INIT_COMPILER_OPTIONS",

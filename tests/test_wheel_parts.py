@@ -73,3 +73,19 @@ def test_a_folder_without_a_manifest_is_refused(verb, tmp_path, capsys):
     )
     code, out = run(argv, capsys)
     assert code == 2 and "has no manifest.json" in out.err
+
+
+def test_runs_before_the_project_dependencies_are_installed():
+    """The device has no mujoco until the parts are joined and installed: the tool must not
+    import it (through dpadapt_jax, whose package imports envs)."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys, benchmarks.perf.wheel_parts as wp; "
+        "print(sorted(m for m in ('mujoco', 'jax', 'envs', 'dpadapt_jax') if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == "[]", out

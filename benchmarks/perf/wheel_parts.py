@@ -17,6 +17,9 @@ and checks each one's sha256, then says which are still missing; ``join`` checks
 there, joins them, checks the whole wheel's sha256 and writes it under its own name. Every
 step exits 2 with one line on bad input or a checksum that does not match. Keep the parts'
 folder out of git (``.git/info/exclude``).
+
+It runs on the device before the wheels it carries are installed, so it imports the standard
+library and ``benchmarks.common`` only: ``dpadapt_jax`` imports ``envs``, which needs mujoco.
 """
 
 from __future__ import annotations
@@ -30,12 +33,25 @@ import sys
 from pathlib import Path
 
 from benchmarks.common import OneLineParser, fail
-from dpadapt_jax.files import file_sha256 as sha256
-from dpadapt_jax.files import write_atomic, write_json
 
 MANIFEST = "manifest.json"
 LIMIT_MIB = 64  # a device call's working tree, carried paths included
 MARGIN_MIB = 2
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _write(path: Path, data: bytes) -> None:
+    """``data`` to ``path`` through a temporary file beside it and a rename."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
 
 
 def tree_bytes(repo: Path, beside: list[Path]) -> int:
@@ -61,12 +77,12 @@ def split(wheel: Path, out: Path, part_bytes: int) -> dict:
         for k in range(n):
             name = f"part-{k:02d}"
             data = f.read(part_bytes)
-            write_atomic(out / name, data)
+            _write(out / name, data)
             parts.append(
                 {"name": name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
             )
     manifest = {"wheel": wheel.name, "bytes": size, "sha256": sha256(wheel), "parts": parts}
-    write_json(out / MANIFEST, manifest, indent=1)
+    _write(out / MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode())
     return manifest
 
 

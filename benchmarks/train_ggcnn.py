@@ -3,6 +3,7 @@
     python -m benchmarks.train_ggcnn --out DIR [--views N] [--steps N] [--batch-size B]
         [--train-objects block,teapot] [--test-objects banana] [--test-grippers G1,G4,G5]
         [--episodes N] [--robot franka] [--seed S]
+    python -m benchmarks.train_ggcnn --measure TRAINED --out DIR [--episodes N] ...
 
 Views (`envs.grasp_views.sample_view`) are rendered in the task scenes with the base gripper
 G0: the block (drawn as boxes of other sizes) in pick_place's scene and the teapot in pour's,
@@ -15,9 +16,17 @@ the four heads' weighted squared error. Then it is measured where it was not tra
   lies within 2 cm (horizontally) of the object's true grasp centre ("on target"), the
   median of that distance, and the angle error at the centroid;
 - grasps: the scripted expert of the object's task, from the episode's start, grasping at
-  the world point under the G*prob centroid of the start's hand-eye view (instead of the true
-  object position; the yaw stays the true one), to the task's end: successes per object and
-  gripper.
+  the world point under the G*prob centroid of one hand-eye view (instead of the true object
+  position; the yaw stays the true one), to the task's end: successes per object and gripper.
+  The view is taken from a look pose `LOOK_HEIGHT` above the nominal grasp centre (the
+  config's object position, not the episode's noisy one), tool down: the kind of pose the
+  training views come from. The episode's start (the reference TCP, about 23 cm off the
+  object and 45 cm above it) is not: the object sits small at the image's edge there, and
+  the network, never trained on such views, finds nothing or the wrong thing.
+
+``--measure TRAINED`` skips the training: it measures the GG-CNN an earlier run wrote to
+TRAINED (its training objects are the card's) and writes the same weights with a card whose
+measurements are new (``--out`` may be TRAINED itself; its log is kept).
 
 Writes ``DIR/ggcnn.msgpack`` and ``DIR/ggcnn.json`` (config, sha256, training record and the
 measurements; what ``benchmarks.train --grasp-map DIR`` reads), ``DIR/log.jsonl``. A killed run
@@ -43,6 +52,7 @@ OBJECT_SCENES = {
     "teapot": ("pour", None),
 }
 ON_TARGET = 0.02  # m, horizontal distance of the centroid's point to the grasp centre
+LOOK_HEIGHT = 0.15  # m, the grasp test's look pose above the nominal grasp centre
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -69,6 +79,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-every", type=int, default=500)
+    p.add_argument("--measure", default=None, help="a trained GG-CNN to measure, not train")
     return p
 
 
@@ -114,7 +125,16 @@ def check_args(args: argparse.Namespace) -> dict:
     except ValueError as err:
         _fail(str(err))
     check_output_dir("--out", Path(args.out))
-    return {"train": train, "test": test, "grippers": grippers}
+    trained = None
+    if args.measure is not None:
+        from dpadapt_jax import ggcnn
+
+        try:
+            trained = ggcnn.load(args.measure)
+        except (ValueError, OSError) as err:
+            _fail(f"--measure {args.measure!r}: {err}")
+        train = tuple(trained[2].get("training", {}).get("objects", train))
+    return {"train": train, "test": test, "grippers": grippers, "trained": trained}
 
 
 def _env(robot: str, obj: str, grippers: tuple[str, ...]):
@@ -259,6 +279,21 @@ def _metrics_program(config):
     return jax.jit(jax.vmap(per_view, in_axes=(None, 0, 0, 0, 0, 0, 0, 0)))
 
 
+def look_data(env, m, state, offset):
+    """``state``'s data with the arm at the grasp test's look pose: the TCP `LOOK_HEIGHT` above
+    the nominal grasp centre (the nominal object position + ``offset``, the grasp centre's
+    offset from the object's origin), the start's tool rotation; kinematics done."""
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from envs.controller import solve_flange_ik
+
+    rot = state.start.flange_rot
+    tcp = (jnp.asarray(env.nominal_object_pos(), jnp.float32) + offset).at[2].add(LOOK_HEIGHT)
+    flange = tcp - rot[:, 2] * state.gripper.tcp_offset
+    return mjx.kinematics(m, solve_flange_ik(m, state.data, env.idx, flange, rot))
+
+
 def grasp_at_centroid(
     env, config, params, episodes: int, seed: int, max_steps: int | None, grippers: int
 ):
@@ -278,11 +313,11 @@ def grasp_at_centroid(
     def episode(rng, gripper):
         state = env.reset(rng, gripper)
         m = env.model_at(state.config)
+        offset = object_grasp_centre(env, facts, state.data) - state.start.object_pos
         depth, cam_pos, cam_xmat, centroid, found = ggcnn.hand_view_map(
-            config, params, m, state.data
+            config, params, m, look_data(env, m, state, offset)
         )
         point = ggcnn.pixel_to_world(config.camera, depth, centroid, cam_pos, cam_xmat)
-        offset = object_grasp_centre(env, facts, state.data) - state.start.object_pos
         guess = state.start.object_pos.at[:2].set(point[:2] - offset[:2])
         start = state.start.replace(object_pos=guess)
 
@@ -320,11 +355,17 @@ def main(argv: list[str] | None = None) -> int:
 
     from dpadapt_jax import ggcnn
 
-    config = ggcnn.GraspMapConfig()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "log.jsonl"
-    log_path.write_text("")
+    if sets["trained"] is None:
+        config = ggcnn.GraspMapConfig()
+        log_path.write_text("")
+    else:
+        config, params, trained_card = sets["trained"]
+        old_log = Path(args.measure) / "log.jsonl"
+        if old_log.is_file() and old_log.resolve() != log_path.resolve():
+            log_path.write_bytes(old_log.read_bytes())
     t0 = time.perf_counter()
     say = functools.partial(print, flush=True)
     say(f"devices: {jax.devices()}")
@@ -340,15 +381,18 @@ def main(argv: list[str] | None = None) -> int:
         say(f"rendered {n} views of {obj} with {grippers[g]} in {time.perf_counter() - t:.1f} s")
         return views
 
-    train_sets = [views_of(o, 0, args.views, i) for i, o in enumerate(sets["train"])]
-    depth = np.concatenate([s[0] for s in train_sets])
-    labels = {k: np.concatenate([s[1][k] for s in train_sets]) for k in train_sets[0][1]}
-    say(
-        f"training on {depth.shape[0]} views ({labels['quality'].mean() * 100:.2f}% grasp "
-        "pixels); the first log line comes after the step compiles"
-    )
-    params, record = train_network(config, depth, labels, args, log_path, say)
-    del depth, labels, train_sets
+    if sets["trained"] is None:
+        train_sets = [views_of(o, 0, args.views, i) for i, o in enumerate(sets["train"])]
+        depth = np.concatenate([s[0] for s in train_sets])
+        labels = {k: np.concatenate([s[1][k] for s in train_sets]) for k in train_sets[0][1]}
+        say(
+            f"training on {depth.shape[0]} views ({labels['quality'].mean() * 100:.2f}% grasp "
+            "pixels); the first log line comes after the step compiles"
+        )
+        params, record = train_network(config, depth, labels, args, log_path, say)
+        del depth, labels, train_sets
+    else:
+        say(f"measuring the GG-CNN of {args.measure} (trained on {', '.join(sets['train'])})")
 
     results = {"images": {}, "grasps": {}}
     for i, obj in enumerate(objects):
@@ -368,8 +412,8 @@ def main(argv: list[str] | None = None) -> int:
                 results["grasps"][f"{obj}/{gripper}"] = res
                 say(f"{obj}/{gripper} grasps at the centroid: {res}")
             say(f"  ({time.perf_counter() - t:.1f} s)")
-    card = {
-        "training": {
+    if sets["trained"] is None:
+        training = {
             "robot": args.robot,
             "gripper": "G0",
             "objects": list(sets["train"]),
@@ -379,7 +423,16 @@ def main(argv: list[str] | None = None) -> int:
             "positive_weight": args.positive_weight,
             "seed": args.seed,
             **record,
-        },
+        }
+        trained_on = {}
+    else:  # the measurements are this run's; the training, and where it ran, the card's
+        training = trained_card["training"]
+        trained_on = {
+            "training_device": trained_card.get("training_device", trained_card.get("device"))
+        }
+    card = {
+        "training": training,
+        **trained_on,
         "measured": results,
         "device": str(jax.devices()[0].device_kind),
         "jax_version": jax.__version__,

@@ -118,6 +118,9 @@ def test_short_real_run_writes_rows_and_consistent_traces(tiny_push_policy, tmp_
         (["--out", "{tmp}/d.txt"], "--out"),
         (["--npz", "{tmp}/d.npy"], "--npz"),
         (["--policy", "{tmp}/missing"], "--policy"),
+        (["--option", "start_pose=nowhere"], "start_pose"),
+        (["--option", "object=banana"], "--object"),
+        (["--option", "nope=1"], "nope"),
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, tmp_path, capsys):

@@ -2,6 +2,8 @@
 points into the hand-eye image against its inverse, the grasp labels against C MuJoCo's ray
 casts, and a GG-CNN that learns from labelled views (CPU, a 16 x 16 hand-eye camera)."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -184,6 +186,24 @@ def test_ggcnn_learns_and_saves(tmp_path, views):
         jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(loaded), strict=True
     ):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # --measure: the same weights measured again in place; the training record and log stay.
+    (tmp_path / "net" / "log.jsonl").write_text('{"step": 100}\n')
+    argv = ["--measure", "net", "--out", "net", "--train-objects", "block", "--test-objects", ""]
+    argv += ["--test-grippers", "", "--test-views", "2", "--episodes", "0"]
+    cwd = os.getcwd()
+    try:
+        os.chdir(tmp_path)
+        assert tg.main(argv) == 0
+    finally:
+        os.chdir(cwd)
+    config, again, card = ggcnn.load(tmp_path / "net")
+    assert config == TINY_MAP and card["training"]["steps"] == 200
+    assert list(card["measured"]["images"]) == ["block/G0"] and "training_device" in card
+    assert (tmp_path / "net" / "log.jsonl").read_text() == '{"step": 100}\n'
+    for a, b in zip(
+        jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(again), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     weights = tmp_path / "net" / ggcnn.WEIGHTS_FILE
     blob = bytearray(weights.read_bytes())
     blob[-1] ^= 1
@@ -213,6 +233,7 @@ def test_train_ggcnn_refuses_bad_input(tmp_path, capsys):
         (["--out", tmp_path / "b", "--test-grippers", "G0"], "--test-grippers"),
         (["--out", tmp_path / "c", "--steps", "0"], "--steps"),
         (["--out", tmp_path / "d", "--robot", "ur5"], "--robot"),
+        (["--out", tmp_path / "e", "--measure", tmp_path / "none"], "--measure"),
     ):
         with pytest.raises(SystemExit) as exit_:
             tg.main([str(a) for a in argv])
@@ -220,3 +241,40 @@ def test_train_ggcnn_refuses_bad_input(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert needle in err and len(err.splitlines()) == 1
         assert not (tmp_path / argv[1].name).exists()
+
+
+def test_the_grasp_test_looks_from_above_the_nominal_grasp(block_env):
+    """`train_ggcnn.look_data`: the TCP stands LOOK_HEIGHT over the nominal grasp centre with
+    the start's tool rotation, and the object's grasp region is in the hand-eye view there,
+    for either gripper, while the episode's start (the reference TCP) shows it at most at the
+    edge: a handful of pixels against the look pose's many (the shipped 64 x 64 camera)."""
+    from envs.grasp_views import object_grasp_centre, view_labels
+
+    env = block_env
+    facts = grasp_facts(env)
+    nominal = np.asarray(env.nominal_object_pos())
+
+    def views(key, config):
+        state = env.reset(key, config)
+        m = env.model_at(state.config)
+        offset = object_grasp_centre(env, facts, state.data) - state.start.object_pos
+        d = tg.look_data(env, m, state, offset)
+        out = []
+        for data in (state.data, d):
+            jaw = data.site_xmat[env.ids.tcp_site].reshape(3, 3)[:, 1]
+            out.append(view_labels(HAND_CAMERA, facts, m, data, jaw)[1]["quality"].sum())
+        tool = d.site_xmat[env.ids.tcp_site].reshape(3, 3)
+        return d.site_xpos[env.ids.tcp_site], tool, state.start.flange_rot, offset, *out
+
+    run = jax.jit(jax.vmap(views))
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    tcp, tool, start_rot, offset, at_start, at_look = jax.device_get(
+        run(keys, jnp.array([0, 1, 0, 1], jnp.int32))
+    )
+    want = nominal + offset
+    want[:, 2] += tg.LOOK_HEIGHT
+    np.testing.assert_allclose(tcp, want, atol=2e-3)
+    np.testing.assert_allclose(tool[:, :, 2], start_rot[:, :, 2], atol=1e-2)  # tool down
+    # Measured: 1-2 grasp pixels at the start, 16 (G0) and 7-8 (G1, its fingers in the view)
+    # at the look pose.
+    assert (at_look >= 5).all() and at_look.sum() > 4 * at_start.sum(), (at_start, at_look)

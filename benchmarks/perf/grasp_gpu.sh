@@ -2,12 +2,16 @@
 # The grasp map's GPU run, in parts that each fit one 10-minute device call:
 #
 #   bash benchmarks/perf/grasp_gpu.sh ggcnn WORK OUT   # GG-CNN: views, training, measurements
+#   bash benchmarks/perf/grasp_gpu.sh measure WORK OUT # GG-CNN: measure GGCNN's (trained) again
 #   bash benchmarks/perf/grasp_gpu.sh train WORK OUT   # the "ours" policy (DP3 + G*prob)
 #   bash benchmarks/perf/grasp_gpu.sh case1 WORK OUT   # Table I case 1 with every paper row
 #   bash benchmarks/perf/grasp_gpu.sh case2 WORK OUT   # case 2 (the unseen banana)
 #   bash benchmarks/perf/grasp_gpu.sh case3 WORK OUT   # case 3 (Kuka, 22 cm platform)
 #   bash benchmarks/perf/grasp_gpu.sh all WORK OUT     # all five: ggcnn, train, then the
-#                                                      # three cases side by side on the card
+#                                                      # three cases side by side on the card;
+#                                                      # with GGCNN set (a trained one, e.g.
+#                                                      # results/policies/grasp/ggcnn), measure
+#                                                      # beside train instead of ggcnn first
 #
 # `all` runs past one call's 10 minutes; start it with benchmarks/perf/detached.sh:
 #   bash benchmarks/perf/detached.sh start /tmp/work bash benchmarks/perf/grasp_gpu.sh all /tmp/work /tmp/work/out
@@ -42,6 +46,15 @@ case "$part" in
       --episodes "$GRASP_EPISODES" --test-views "$TEST_VIEWS"
     tar -czf "$out/ggcnn.tar.gz" -C "$work" ggcnn
     ;;
+  measure)
+    echo "== GG-CNN measured again $(date +%T)"
+    rm -rf "$work/ggcnn_measured"
+    python -m benchmarks.train_ggcnn --measure "${GGCNN:?measure needs GGCNN, a trained GG-CNN}" \
+      --out "$work/ggcnn_measured" --episodes "$GRASP_EPISODES" --test-views "$TEST_VIEWS"
+    rm -rf "$work/ggcnn_out" && mkdir -p "$work/ggcnn_out"
+    cp -r "$work/ggcnn_measured" "$work/ggcnn_out/ggcnn"
+    tar -czf "$out/ggcnn.tar.gz" -C "$work/ggcnn_out" ggcnn
+    ;;
   train)
     echo "== train ours $(date +%T)"
     python -m benchmarks.train --task pick_place --data "$DATA" --config small --seed 0 \
@@ -64,8 +77,14 @@ case "$part" in
     ;;
   all)
     self=${BASH_SOURCE[0]}
-    bash "$self" ggcnn "$work" "$out"
-    bash "$self" train "$work" "$out"
+    if [ -n "${GGCNN:-}" ]; then
+      bash "$self" measure "$work" "$out" > "$out/measure.log" 2>&1 &
+      measuring=$!
+      bash "$self" train "$work" "$out"
+    else
+      bash "$self" ggcnn "$work" "$out"
+      bash "$self" train "$work" "$out"
+    fi
     # The three sweeps share the card, each allocating as it goes, and their compiles (on
     # the host's cores) overlap the others' episodes. A sweep that fails beside the others
     # (out of memory, say) resumes alone afterwards from the cells it finished.
@@ -86,10 +105,14 @@ case "$part" in
         tail -n 25 "$out/$c.alone.log"
       fi
     done
+    if [ -n "${measuring:-}" ]; then
+      if wait "$measuring"; then echo "== measure ok"; else echo "== measure failed"; status=1; fi
+      tail -n 40 "$out/measure.log"
+    fi
     exit "$status"
     ;;
   *)
-    echo "unknown part $part: ggcnn, train, case1, case2, case3 or all" >&2
+    echo "unknown part $part: ggcnn, measure, train, case1, case2, case3 or all" >&2
     exit 2
     ;;
 esac

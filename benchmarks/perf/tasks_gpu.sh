@@ -14,6 +14,9 @@
 #   bash benchmarks/perf/tasks_gpu.sh rerun WORK OUT  # the shipped policies' case 1, case 3,
 #                                                     # push and heatmap sweeps again with cubic
 #                                                     # servos: which cells the controller moves
+#   bash benchmarks/perf/tasks_gpu.sh rest WORK OUT   # what the first run (git d796e53) left:
+#                                                     # pour_default trained alone, then pour
+#                                                     # with it beside rerun
 #
 # `all` runs past one call's 10 minutes; start it with benchmarks/perf/detached.sh:
 #   bash benchmarks/perf/detached.sh start /tmp/work bash benchmarks/perf/tasks_gpu.sh all /tmp/work /tmp/work/out
@@ -66,12 +69,15 @@ pour_opts() {  # the task options of pour policy $1's demonstrations
   if [ "$1" = pour_return ]; then echo "$POUR_OPTS --option return_height=0.09"; else echo "$POUR_OPTS"; fi
 }
 
-# The best shippable pour policy on Franka G0 (dp successes in the base sweeps; the first on a
-# tie). The default network (about 40 MB exported) is measured but not shipped: the repository
-# travels to the device in one call of 64 MiB, and it holds 41 MB already.
+# The default network (48 MB exported) is measured and used but not shipped: the repository
+# travels to the device in one call of 64 MiB, and it holds 47 MB already.
 SHIPPED_POURS="pour_small pour_return"
+COMMON="--batch-size $BATCH --learning-rate 1e-3 --checkpoint-every 1000"
+# The pour policy that `pour` runs: POUR_POLICY, else the best on Franka G0 (dp successes in
+# the base sweeps; the first on a tie).
 best_pour() {
-  python - "$out" $SHIPPED_POURS <<'EOF'
+  if [ -n "${POUR_POLICY:-}" ]; then echo "$POUR_POLICY"; return; fi
+  python - "$out" $POURS <<'EOF'
 import csv, sys
 from pathlib import Path
 
@@ -117,7 +123,7 @@ every_method() {
 case "$part" in
   train)
     echo "== train $(date +%T)"
-    common="--batch-size $BATCH --learning-rate 1e-3 --checkpoint-every 1000"
+    common=$COMMON
     # shellcheck disable=SC2086
     {
       train pour_small --task pour --data "$POUR_DATA" \
@@ -191,8 +197,26 @@ case "$part" in
     tail -n 14 "$out"/*_cubic.md
     exit "$status"
     ;;
+  rest)
+    echo "== the rest of the first run $(date +%T)"
+    # pour's BC is shipped (results/policies/pour/bc_cubic); the default network is not
+    [ -d "$work/pour_bc" ] || cp -r results/policies/pour/bc_cubic "$work/pour_bc"
+    if [ ! -d "$work/pour_default" ]; then
+      # shellcheck disable=SC2086
+      train pour_default --task pour --data "$POUR_DATA" --config default --steps "$STEPS" $COMMON
+    fi
+    POUR_POLICY=pour_default bash "$self" pour "$work" "$out" > "$out/pour.log" 2>&1 &
+    p1=$!
+    bash "$self" rerun "$work" "$out" > "$out/rerun.log" 2>&1 &
+    p2=$!
+    status=0
+    wait "$p1" || status=1
+    wait "$p2" || status=1
+    tail -n 30 "$out/pour.log" "$out/rerun.log"
+    exit "$status"
+    ;;
   *)
-    echo "unknown part $part: train, base, pour, push, all or rerun" >&2
+    echo "unknown part $part: train, base, pour, push, all, rerun or rest" >&2
     exit 2
     ;;
 esac

@@ -2,7 +2,7 @@
 
     python -m benchmarks.tools.diagnose --task pick_place --robot kuka --gripper G5 --method dp_ap \
         [--object block] [--platform-h 0.22] [--episodes 16] [--seed 0] [--policy DIR] \
-        [--max-steps N] [--out JSON] [--npz NPZ]
+        [--max-steps N] [--option KEY=VALUE ...] [--out JSON] [--npz NPZ]
 
 Runs the first ``--episodes`` episodes of a sweep cell (the sweep's keys,
 ``episode_keys(seed, 0, N)``: episode i here is episode i of the sweep's cell) with one
@@ -37,7 +37,14 @@ import json
 import sys
 from pathlib import Path
 
-from benchmarks.common import OneLineParser, check_output_file, check_scene, fail, git_sha
+from benchmarks.common import (
+    OneLineParser,
+    check_output_file,
+    check_scene,
+    fail,
+    git_sha,
+    parse_task_options,
+)
 from dpadapt_jax.files import write_json
 
 PROG = "benchmarks.tools.diagnose"
@@ -58,6 +65,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--policy", default=None, help="exported diffusion policy directory")
     parser.add_argument("--max-steps", type=int, default=None, help="override max_steps")
+    parser.add_argument(
+        "--option", action="append", default=[], metavar="KEY=VALUE", help="task config field"
+    )
     parser.add_argument("--out", default=None, help=f"JSON path (default {DEFAULT_OUT})")
     parser.add_argument("--npz", default=None, help="also write the raw traces here")
     return parser
@@ -81,8 +91,11 @@ def validate(args: argparse.Namespace) -> dict:
         raise ValueError(f"--object {obj!r} for task {args.task}: allowed {', '.join(objects)}")
     check_range("--episodes", args.episodes, 1, None, integer=True)
     options = task_options(args.task, obj, platform_h=args.platform_h, max_steps=args.max_steps)
+    extra = parse_task_options("--option", args.option)
+    for key in set(extra) & set(options):
+        raise ValueError(f"--option {key}: give it as --{key.replace('_', '-')}")
     try:
-        config = make_config(args.task, **options)
+        config = make_config(args.task, **options, **extra)
     except ValueError as err:
         raise ValueError(f"task config: {err}") from None
     out = Path(

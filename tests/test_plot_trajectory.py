@@ -82,6 +82,7 @@ def test_json_series_per_method(episode):
     doc = episode["series"]
     assert list(doc["methods"]) == list(METHODS)
     assert doc["max_steps"] == MAX_STEPS and doc["height"] == "tcp" and doc["tilt_axis"] == "x"
+    assert doc["rotation_map"] == "off"  # push tilts nothing: the task's default
     np.testing.assert_allclose(doc["time_s"], np.arange(MAX_STEPS + 1) * 0.1, atol=1e-9)
     bound = ProjectionSettings().eps_safe + doc["fingertip_offset"] - doc["tcp_offset"]
     for name, s in doc["methods"].items():
@@ -165,6 +166,7 @@ BAD_INPUT = {
     "max steps as option": (["--option", "max_steps=9"], "give it as --max-steps"),
     "unknown height": (["--height", "elbow"], "unknown --height"),
     "unknown tilt axis": (["--tilt-axis", "z"], "unknown --tilt-axis"),
+    "unknown rotation map": (["--rotation-map", "maybe"], "--rotation-map 'maybe'"),
     "missing policy": (["--policy", "{nowhere}"], "does not exist"),
     "no checkpoint": (["--policy", "{empty}"], "no checkpoint"),
     "policy of another task": (["--task", "pour"], "was trained on task 'push', not 'pour'"),

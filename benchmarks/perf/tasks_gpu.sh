@@ -16,7 +16,8 @@
 #                                                     # servos: which cells the controller moves
 #   bash benchmarks/perf/tasks_gpu.sh rest WORK OUT   # what the first run (git d796e53) left:
 #                                                     # pour_default trained alone, then pour
-#                                                     # with it beside rerun
+#                                                     # with it (and the tilt figures with and
+#                                                     # without eq. 2) beside rerun
 #
 # `all` runs past one call's 10 minutes; start it with benchmarks/perf/detached.sh:
 #   bash benchmarks/perf/detached.sh start /tmp/work bash benchmarks/perf/tasks_gpu.sh all /tmp/work /tmp/work/out
@@ -211,6 +212,16 @@ case "$part" in
     p2=$!
     status=0
     wait "$p1" || status=1
+    # the tilt map (eq. 2) at work: the same episode with and without it, Franka G2 and G5
+    for g in G2 G5; do
+      for map in on off; do
+        # shellcheck disable=SC2086
+        python -m benchmarks.tools.plot_trajectory --task pour --robot franka --gripper "$g" \
+          --methods dp_adapt,dp_ap --rotation-map "$map" $(pour_opts pour_default) \
+          --policy "$work/pour_default" --out "$out/pour_franka_${g}_rotation_${map}.png" \
+          >> "$out/rotation.log" 2>&1 || status=1
+      done
+    done
     wait "$p2" || status=1
     tail -n 30 "$out/pour.log" "$out/rerun.log"
     exit "$status"

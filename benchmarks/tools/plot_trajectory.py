@@ -2,8 +2,8 @@
 
     python -m benchmarks.tools.plot_trajectory [--task push] [--robot franka] [--gripper G1] \
         [--methods dp,dp_ap] [--policy DIR] [--seed 0] [--episode 0] [--max-steps N] \
-        [--height tcp|fingertip|flange] [--tilt-axis x|y] [--option KEY=VALUE ...] \
-        [--out PNG] [--video MP4]
+        [--height tcp|fingertip|flange] [--tilt-axis x|y] [--rotation-map on|off] \
+        [--option KEY=VALUE ...] [--out PNG] [--video MP4]
 
 The paper's push and pour figures: ONE episode (key ``episode_keys(seed, episode)``) of the
 exported diffusion policy in ``--policy`` (default ``results/policies/{task}/diffusion``) on
@@ -33,6 +33,9 @@ outcome:
   with the pot turned sideways (``--option object_yaw=1.5708``) that axis is world x again.
   The rollout's QP has no rotation rows, so no tilt bound is drawn; for pour the task's
   ``pour_angle`` (a threshold on the teapot's tilt, not a constraint) is drawn dotted.
+
+``--rotation-map off`` runs the adapting methods without the tilt map (eq. 2; on by default
+for pour, the task that tilts): the same episode with and without it shows the work it does.
 
 Next to the PNG: ``<stem>.json`` (settings, per method outcome, length and every plotted
 series) and ``<stem>.csv`` (one row per time step, t = 0 included: time_s, then per method
@@ -133,6 +136,11 @@ def _parser() -> argparse.ArgumentParser:
         "--height", default="tcp", help="plotted point: tcp (default), fingertip or flange"
     )
     parser.add_argument("--tilt-axis", default=None, help="x or y (default x; y for pour)")
+    parser.add_argument(
+        "--rotation-map",
+        default=None,
+        help="on or off: the adapting methods' tilt map (eq. 2; default: the task's, on for pour)",
+    )
     parser.add_argument("--out", default=None, help=f"PNG path (default {DEFAULT_OUT})")
     parser.add_argument("--video", default=None, help="also render an MP4 here")
     return parser
@@ -192,6 +200,9 @@ def validate(args: argparse.Namespace) -> dict:
     tilt_axis = args.tilt_axis or ("y" if args.task == "pour" and not sideways else "x")
     if tilt_axis not in TILT_AXES:
         raise ValueError(f"unknown --tilt-axis {tilt_axis!r}; known: {', '.join(TILT_AXES)}")
+
+    if args.rotation_map not in (None, "on", "off"):
+        raise ValueError(f"--rotation-map {args.rotation_map!r}: allowed on, off")
 
     png = Path(args.out or DEFAULT_OUT.format(task=args.task, gripper=args.gripper))
     if png.suffix.lower() != ".png":
@@ -316,7 +327,9 @@ def run_episode(args: argparse.Namespace, plan: dict) -> dict:
     env = envs.load(args.task, robot=args.robot, gripper=[args.gripper], config=plan["config"])
     policy_config, params, normalizer = plan.get("loaded") or checkpoint.load_policy(plan["policy"])
     layout = env.obs_layout
-    run = ro.make_rollout(env, [(policy_config, normalizer)], record=ro.RECORDS)
+    rotation = None if args.rotation_map is None else float(args.rotation_map == "on")
+    table = ro.gripper_contexts(env, rotation_on=rotation)
+    run = ro.make_rollout(env, [(policy_config, normalizer)], record=ro.RECORDS, table=table)
     ta = policy_config.n_action_steps
     n_chunks = run.n_steps // ta
     rng = episode_keys(args.seed, args.episode, 1)[0]
@@ -371,6 +384,7 @@ def run_episode(args: argparse.Namespace, plan: dict) -> dict:
         "gripper": gripper,
         "n_chunks": n_chunks,
         "n_action_steps": ta,
+        "rotation_on": bool(np.asarray(table.rotation_on).max() > 0.5),
     }
 
 
@@ -415,6 +429,7 @@ def write_series(args: argparse.Namespace, plan: dict, ep: dict) -> None:
             "QP's fingertip bound expressed at the plotted point (tool pointing down)"
         ),
         "tilt_axis": axis,
+        "rotation_map": "on" if ep["rotation_on"] else "off",
         "eps_safe": ep["eps_safe"],
         "tcp_offset": gripper.tcp_offset,
         "fingertip_offset": gripper.fingertip_offset,

@@ -193,9 +193,10 @@ def policy_label(target: str, kwargs: dict[str, str], bundle) -> str:
     return text + (f"@{bundle.label}" if bundle.label else "")
 
 
-def parse_task_options(flag: str, items: list[str] | None) -> dict:
+def parse_task_options(flag: str, items: list[str] | None, flagged: tuple[str, ...] = ()) -> dict:
     """``KEY=VALUE`` strings -> task config overrides: each VALUE read as JSON where it is
-    JSON (numbers, true/false, lists as tuples), else as the string itself."""
+    JSON (numbers, true/false, lists as tuples), else as the string itself. A key in
+    ``flagged`` (a field the command has its own flag for) is refused, naming that flag."""
     options: dict = {}
     for item in items or []:
         key, sep, text = item.partition("=")
@@ -203,6 +204,8 @@ def parse_task_options(flag: str, items: list[str] | None) -> dict:
             raise ValueError(f"{flag} {item!r} must look like KEY=VALUE")
         if key in options:
             raise ValueError(f"{flag} gives {key!r} twice")
+        if key in flagged:
+            raise ValueError(f"{flag} {key}: give it as --{key.replace('_', '-')}")
         try:
             value = json.loads(text)
         except json.JSONDecodeError:

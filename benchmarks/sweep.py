@@ -505,11 +505,7 @@ def check_arguments(args: argparse.Namespace) -> dict:
     from envs.tasks.layout import ObsLayout
 
     overrides = task_options(v["task"], obj, **{name: v[name] for name in OPTION_FIELDS})
-    extra = parse_task_options("--option", args.option)
-    for key in extra:
-        if key in OPTION_FIELDS or key == "object":
-            flag = "--" + key.replace("_", "-")
-            raise ValueError(f"--option {key}: give it as {flag}")
+    extra = parse_task_options("--option", args.option, flagged=(*OPTION_FIELDS, "object"))
     make_config(v["task"], **overrides, **extra)  # validates platform_h and the rest
     obs_dim = ObsLayout.for_task(task_class(v["task"]).has_cup).obs_dim
 

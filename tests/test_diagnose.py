@@ -120,6 +120,7 @@ def test_short_real_run_writes_rows_and_consistent_traces(tiny_push_policy, tmp_
         (["--policy", "{tmp}/missing"], "--policy"),
         (["--option", "start_pose=nowhere"], "start_pose"),
         (["--option", "object=banana"], "--object"),
+        (["--option", "max_steps=9"], "give it as --max-steps"),
         (["--option", "nope=1"], "nope"),
     ],
 )

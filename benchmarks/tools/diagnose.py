@@ -91,9 +91,7 @@ def validate(args: argparse.Namespace) -> dict:
         raise ValueError(f"--object {obj!r} for task {args.task}: allowed {', '.join(objects)}")
     check_range("--episodes", args.episodes, 1, None, integer=True)
     options = task_options(args.task, obj, platform_h=args.platform_h, max_steps=args.max_steps)
-    extra = parse_task_options("--option", args.option)
-    for key in set(extra) & set(options):
-        raise ValueError(f"--option {key}: give it as --{key.replace('_', '-')}")
+    extra = parse_task_options("--option", args.option, ("object", "platform_h", "max_steps"))
     try:
         config = make_config(args.task, **options, **extra)
     except ValueError as err:

@@ -183,9 +183,7 @@ def validate(args: argparse.Namespace) -> dict:
     methods = parse_methods(args.methods)
     check_range("--episode", args.episode, 0, MAX_EPISODES - 1, integer=True)
     check_range("--seed", args.seed, 0, MAX_SEED, integer=True)
-    extra = parse_task_options("--option", args.option)
-    if "max_steps" in extra:
-        raise ValueError("--option max_steps: give it as --max-steps")
+    extra = parse_task_options("--option", args.option, flagged=("max_steps",))
     options = {} if args.max_steps is None else {"max_steps": args.max_steps}
     try:
         config = make_config(args.task, **options, **extra)

@@ -34,6 +34,7 @@ import sys
 from pathlib import Path
 
 from benchmarks.common import (
+    MAX_SEED,
     OneLineParser,
     check_output_file,
     check_scene,
@@ -90,7 +91,7 @@ def validate(args: argparse.Namespace) -> dict:
     if args.adapt not in ("on", "off"):
         raise ValueError(f"--adapt {args.adapt!r}: allowed on, off")
     check_range("--samples", args.samples, 1, 4096, integer=True)
-    check_range("--seed", args.seed, 0, 2**31 - 1, integer=True)
+    check_range("--seed", args.seed, 0, MAX_SEED, integer=True)
     try:
         tilts = [float(v) for v in args.tilt_y.split(",") if v.strip()]
     except ValueError:
@@ -129,17 +130,16 @@ def validate(args: argparse.Namespace) -> dict:
 
 def _turn_y(obs, degrees: float, layout):
     """``obs`` [To, Do] with the tool turned about world y by ``degrees``."""
+    import jax
+    import jax.numpy as jnp
     import numpy as np
 
-    from envs.geometry import rot6, rot6_to_matrix
+    from envs.geometry import rot6, rot6_to_matrix, rotvec_to_matrix
 
-    c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
-    turn = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], np.float32)
+    turn = rotvec_to_matrix(jnp.array([0.0, math.radians(degrees), 0.0], jnp.float32))
     part = layout.span("flange_rot6")
     out = obs.copy()
-    for i in range(obs.shape[0]):
-        r = np.asarray(rot6_to_matrix(obs[i, part]))
-        out[i, part] = np.asarray(rot6(turn @ r))
+    out[:, part] = np.asarray(jax.vmap(lambda v: rot6(turn @ rot6_to_matrix(v)))(obs[:, part]))
     return out
 
 
@@ -166,14 +166,19 @@ def measure(args: argparse.Namespace, plan: dict) -> list[dict]:
     import envs
     from dpadapt_jax import adaptation as ad
     from dpadapt_jax import policy as pol
-    from envs.grippers import get_gripper
+    from envs.grippers import BASE_GRIPPER, get_gripper
+    from envs.tasks.base import ACT_TRANSLATION, ACT_WIDTH
 
     config, params, normalizer = plan["loaded"]
     env = envs.load(args.task, robot=args.robot, gripper=[args.gripper], config=plan["config"])
     layout, width = env.obs_layout, env.grasp_width
     new = get_gripper(args.gripper)
-    base = get_gripper("G0") if args.adapt == "on" else new
-    p = ad.adaptation_params(base, new, grasp_width_base=width, grasp_width_new=width)
+    if args.adapt == "on":
+        p = ad.adaptation_params(
+            get_gripper(BASE_GRIPPER), new, grasp_width_base=width, grasp_width_new=width
+        )
+    else:
+        p = ad.identity_params(new, grasp_width=width)
     rotation = float(env.adapts_rotation and args.adapt == "on")
     keys = jax.random.split(jax.random.key(args.seed), args.samples)
     first = config.n_obs_steps - 1
@@ -188,8 +193,8 @@ def measure(args: argparse.Namespace, plan: dict) -> list[dict]:
     rows = []
     for name, window in variants(plan, layout):
         ex = np.asarray(chunks(jnp.asarray(window)))
-        dz = ex[..., 2].sum(-1)
-        grip = np.asarray(ad.unadapt_width(jnp.asarray(ex[..., 6]), p))
+        dz = ex[..., ACT_TRANSLATION.stop - 1].sum(-1)
+        grip = np.asarray(ad.unadapt_width(jnp.asarray(ex[..., ACT_WIDTH]), p))
         rows.append(
             {
                 "variant": name,

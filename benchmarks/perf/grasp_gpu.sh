@@ -48,12 +48,10 @@ case "$part" in
     ;;
   measure)
     echo "== GG-CNN measured again $(date +%T)"
-    rm -rf "$work/ggcnn_measured"
+    rm -rf "$work/measured"
     python -m benchmarks.train_ggcnn --measure "${GGCNN:?measure needs GGCNN, a trained GG-CNN}" \
-      --out "$work/ggcnn_measured" --episodes "$GRASP_EPISODES" --test-views "$TEST_VIEWS"
-    rm -rf "$work/ggcnn_out" && mkdir -p "$work/ggcnn_out"
-    cp -r "$work/ggcnn_measured" "$work/ggcnn_out/ggcnn"
-    tar -czf "$out/ggcnn.tar.gz" -C "$work/ggcnn_out" ggcnn
+      --out "$work/measured/ggcnn" --episodes "$GRASP_EPISODES" --test-views "$TEST_VIEWS"
+    tar -czf "$out/ggcnn.tar.gz" -C "$work/measured" ggcnn
     ;;
   train)
     echo "== train ours $(date +%T)"

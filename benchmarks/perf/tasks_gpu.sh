@@ -124,17 +124,16 @@ every_method() {
 case "$part" in
   train)
     echo "== train $(date +%T)"
-    common=$COMMON
     # shellcheck disable=SC2086
     {
       train pour_small --task pour --data "$POUR_DATA" \
-        --config small --steps "$STEPS" $common &
+        --config small --steps "$STEPS" $COMMON &
       train pour_default --task pour --data "$POUR_DATA" \
-        --config default --steps "$STEPS" $common &
+        --config default --steps "$STEPS" $COMMON &
       train pour_return --task pour --data "$RETURN_DATA" \
-        --config small --steps "$STEPS" $common &
+        --config small --steps "$STEPS" $COMMON &
       train push --task push --data "$PUSH_DATA" \
-        --config small --steps "$PUSH_STEPS" $common &
+        --config small --steps "$PUSH_STEPS" $COMMON &
       train pour_bc --task pour --data "$POUR_DATA" \
         --config small --policy bc --steps "$BC_STEPS" &
       train push_bc --task push --data "$PUSH_DATA" \

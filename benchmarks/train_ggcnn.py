@@ -2,8 +2,8 @@
 
     python -m benchmarks.train_ggcnn --out DIR [--views N] [--steps N] [--batch-size B]
         [--train-objects block,teapot] [--test-objects banana] [--test-grippers G1,G4,G5]
-        [--episodes N] [--robot franka] [--seed S]
-    python -m benchmarks.train_ggcnn --measure TRAINED --out DIR [--episodes N] ...
+        [--episodes N] [--parts images,grasps] [--robot franka] [--seed S]
+    python -m benchmarks.train_ggcnn --measure TRAINED --out DIR [--parts grasps] [--episodes N]
 
 Views (`envs.grasp_views.sample_view`) are rendered in the task scenes with the base gripper
 G0: the block (drawn as boxes of other sizes) in pick_place's scene and the teapot in pour's,
@@ -26,7 +26,9 @@ the four heads' weighted squared error. Then it is measured where it was not tra
 
 ``--measure TRAINED`` skips the training: it measures the GG-CNN an earlier run wrote to
 TRAINED (its training objects are the card's) and writes the same weights with a card whose
-measurements are new (``--out`` may be TRAINED itself; its log is kept).
+measurements are new (``--out`` may be TRAINED itself; its log is kept). ``--parts`` picks
+the measurements (``images``, ``grasps``; both by default); with ``--measure`` a part left
+out keeps the trained card's numbers. The card's ``measured_on`` names the device of each.
 
 Writes ``DIR/ggcnn.msgpack`` and ``DIR/ggcnn.json`` (config, sha256, training record and the
 measurements; what ``benchmarks.train --grasp-map DIR`` reads), ``DIR/log.jsonl``. A killed run
@@ -53,6 +55,7 @@ OBJECT_SCENES = {
 }
 ON_TARGET = 0.02  # m, horizontal distance of the centroid's point to the grasp centre
 LOOK_HEIGHT = 0.15  # m, the grasp test's look pose above the nominal grasp centre
+PARTS = ("images", "grasps")  # the measurements, each with the device that took it
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -80,6 +83,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-every", type=int, default=500)
     p.add_argument("--measure", default=None, help="a trained GG-CNN to measure, not train")
+    p.add_argument(
+        "--parts",
+        default="images,grasps",
+        help="what to measure (comma list of images, grasps); with --measure, a part left out "
+        "keeps the trained card's numbers",
+    )
     return p
 
 
@@ -124,6 +133,9 @@ def check_args(args: argparse.Namespace) -> dict:
             check_range("--max-steps", args.max_steps, 1, 10_000, integer=True)
     except ValueError as err:
         _fail(str(err))
+    parts = tuple(v.strip() for v in args.parts.split(",") if v.strip())
+    if not parts or len(set(parts)) != len(parts) or any(v not in PARTS for v in parts):
+        _fail(f"--parts={args.parts!r} is out of range: allowed a comma list of {', '.join(PARTS)}")
     check_output_dir("--out", Path(args.out))
     trained = None
     if args.measure is not None:
@@ -134,7 +146,7 @@ def check_args(args: argparse.Namespace) -> dict:
         except (ValueError, OSError) as err:
             _fail(f"--measure {args.measure!r}: {err}")
         train = tuple(trained[2].get("training", {}).get("objects", train))
-    return {"train": train, "test": test, "grippers": grippers, "trained": trained}
+    return {"train": train, "test": test, "grippers": grippers, "trained": trained, "parts": parts}
 
 
 def _env(robot: str, obj: str, grippers: tuple[str, ...]):
@@ -395,14 +407,15 @@ def main(argv: list[str] | None = None) -> int:
         say(f"measuring the GG-CNN of {args.measure} (trained on {', '.join(sets['train'])})")
 
     results = {"images": {}, "grasps": {}}
+    parts = sets["parts"]
     for i, obj in enumerate(objects):
-        for g, gripper in enumerate(grippers):
+        for g, gripper in enumerate(grippers if "images" in parts else ()):
             name = f"{obj}/{gripper}"
             views = views_of(obj, g, args.test_views, 1000 + 100 * i + g)
             held = [w for w, h in (("object", obj in sets["test"]), ("gripper", g > 0)) if h]
             results["images"][name] = {"held_out": held, **image_metrics(config, params, views)}
             say(f"{name}: {results['images'][name]}")
-        if args.episodes:
+        if args.episodes and "grasps" in parts:
             t = time.perf_counter()
             say(f"scripted grasps at the centroid, {obj}: compiling and running")
             per = grasp_at_centroid(
@@ -430,11 +443,21 @@ def main(argv: list[str] | None = None) -> int:
         trained_on = {
             "training_device": trained_card.get("training_device", trained_card.get("device"))
         }
+    device = str(jax.devices()[0].device_kind)
+    measured_on = {part: device for part in parts if results[part]}
+    if sets["trained"] is not None:  # a part not measured again: the trained card's, as it was
+        old = trained_card.get("measured", {})
+        old_on = trained_card.get("measured_on", {})
+        for part in PARTS:
+            if part not in parts and old.get(part):
+                results[part] = old[part]
+                measured_on[part] = old_on.get(part, trained_card.get("device"))
     card = {
         "training": training,
         **trained_on,
         "measured": results,
-        "device": str(jax.devices()[0].device_kind),
+        "measured_on": measured_on,
+        "device": device,
         "jax_version": jax.__version__,
         "total_s": round(time.perf_counter() - t0, 1),
     }

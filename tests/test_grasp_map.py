@@ -199,7 +199,20 @@ def test_ggcnn_learns_and_saves(tmp_path, views):
     config, again, card = ggcnn.load(tmp_path / "net")
     assert config == TINY_MAP and card["training"]["steps"] == 200
     assert list(card["measured"]["images"]) == ["block/G0"] and "training_device" in card
+    assert card["measured_on"] == {"images": card["device"]}
     assert (tmp_path / "net" / "log.jsonl").read_text() == '{"step": 100}\n'
+    # --parts grasps: the images are the card's, kept with the device that measured them.
+    card["measured_on"] = {"images": "another device"}
+    ggcnn.save(tmp_path / "net", config, again, card)
+    kept = [*argv[:3], "again", *argv[4:], "--parts", "grasps"]
+    try:
+        os.chdir(tmp_path)
+        assert tg.main(kept) == 0
+    finally:
+        os.chdir(cwd)
+    _, _, card2 = ggcnn.load(tmp_path / "again")
+    assert card2["measured"]["images"] == card["measured"]["images"]
+    assert card2["measured_on"] == {"images": "another device"}
     for a, b in zip(
         jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(again), strict=True
     ):
@@ -234,6 +247,7 @@ def test_train_ggcnn_refuses_bad_input(tmp_path, capsys):
         (["--out", tmp_path / "c", "--steps", "0"], "--steps"),
         (["--out", tmp_path / "d", "--robot", "ur5"], "--robot"),
         (["--out", tmp_path / "e", "--measure", tmp_path / "none"], "--measure"),
+        (["--out", tmp_path / "f", "--parts", "images,videos"], "--parts"),
     ):
         with pytest.raises(SystemExit) as exit_:
             tg.main([str(a) for a in argv])

@@ -56,6 +56,18 @@ OBJECT_SCENES = {
 ON_TARGET = 0.02  # m, horizontal distance of the centroid's point to the grasp centre
 LOOK_HEIGHT = 0.15  # m, the grasp test's look pose above the nominal grasp centre
 PARTS = ("images", "grasps")  # the measurements, each with the device that took it
+# Grasp episodes per compiled call. On CPU, a batch of MJX episodes whose Newton solver
+# factorizes more than jaxlib's LAPACK kernels do in one task (200k flops: about 180 of the
+# scenes' 15 x 15 Cholesky factorizations) is split over XLA's CPU thread pool from inside
+# it; on this repository's 2 cores the 400-episode grasp test hung twice, every pool
+# thread waiting in that split (gdb's stacks of the second). 64 episodes a call stay under
+# that, as the sweep's CPU batch does.
+GRASP_BATCH = {"cpu": 64, "gpu": None}
+
+
+def grasp_batch(flag: int | None, backend: str) -> int | None:
+    """``--grasp-batch``, or the backend's default (None: all episodes in one call)."""
+    return flag if flag is not None else GRASP_BATCH["cpu" if backend == "cpu" else "gpu"]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -79,6 +91,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-steps", type=int, default=None, help="grasp episodes' length (default the task's)"
+    )
+    p.add_argument(
+        "--grasp-batch",
+        type=int,
+        default=None,
+        help=f"grasp episodes per compiled call (default {GRASP_BATCH['cpu']} on CPU, all on GPU)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-every", type=int, default=500)
@@ -127,6 +145,8 @@ def check_args(args: argparse.Namespace) -> dict:
         check_range("--learning-rate", args.learning_rate, 0.0, 1.0, low_open=True)
         check_range("--positive-weight", args.positive_weight, 0.0, 1e6)
         check_range("--episodes", args.episodes, 0, 100_000, integer=True)
+        if args.grasp_batch is not None:
+            check_range("--grasp-batch", args.grasp_batch, 1, 100_000, integer=True)
         check_range("--seed", args.seed, 0, MAX_SEED, integer=True)
         check_range("--log-every", args.log_every, 1, None, integer=True)
         if args.max_steps is not None:
@@ -307,15 +327,24 @@ def look_data(env, m, state, offset):
 
 
 def grasp_at_centroid(
-    env, config, params, episodes: int, seed: int, max_steps: int | None, grippers: int
+    env,
+    config,
+    params,
+    episodes: int,
+    seed: int,
+    max_steps: int | None,
+    grippers: int,
+    batch: int | None = None,
 ):
     """The scripted expert grasping at the G*prob centroid's point, ``episodes`` per gripper
-    of ``env``'s batch (one compiled program): outcome counts per gripper index."""
+    of ``env``'s batch (one compiled program, called on ``batch`` episodes at a time; all at
+    once by default): outcome counts per gripper index."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from dpadapt_jax import ggcnn
+    from envs.batching import call_in_batches
     from envs.grasp_views import grasp_facts, object_grasp_centre
     from envs.tasks import outcomes as oc
 
@@ -343,7 +372,7 @@ def grasp_at_centroid(
     rngs = jax.random.split(jax.random.key(seed + 1), episodes)
     rngs = jnp.tile(rngs, (grippers, 1)) if rngs.ndim == 2 else jnp.tile(rngs, grippers)
     which = jnp.repeat(jnp.arange(grippers, dtype=jnp.int32), episodes)
-    outcome, found, err = jax.device_get(jax.jit(jax.vmap(episode))(rngs, which))
+    outcome, found, err = call_in_batches(jax.jit(jax.vmap(episode)), batch, rngs, which)
     results = []
     for g in range(grippers):
         sel = slice(g * episodes, (g + 1) * episodes)
@@ -419,7 +448,14 @@ def main(argv: list[str] | None = None) -> int:
             t = time.perf_counter()
             say(f"scripted grasps at the centroid, {obj}: compiling and running")
             per = grasp_at_centroid(
-                envs[obj], config, params, args.episodes, args.seed, args.max_steps, len(grippers)
+                envs[obj],
+                config,
+                params,
+                args.episodes,
+                args.seed,
+                args.max_steps,
+                len(grippers),
+                grasp_batch(args.grasp_batch, jax.default_backend()),
             )
             for gripper, res in zip(grippers, per, strict=True):
                 results["grasps"][f"{obj}/{gripper}"] = res

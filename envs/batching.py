@@ -14,7 +14,8 @@ slower than lax.map (docs/design.md section 11); the cause was XLA's CPU fusion 
 which `envs` switches off on import, after which vmap was as fast as or faster than lax.map
 on CPU too (`results/physics_cpu.json`). So the default is vmap everywhere; ``mode="map"``
 (or the environment variable ``DPADAPT_BATCH_MODE=map``) selects the loop, e.g. to bound
-memory. Both paths are tested to agree.
+memory. Both paths are tested to agree. `call_in_batches` calls a compiled function on a long
+batch in pieces of one shape (one compile), where a CPU batch must stay small.
 """
 
 from __future__ import annotations
@@ -225,6 +226,22 @@ def batched(fn: Callable, in_axes: int | None | tuple = 0, *, mode: str | None =
         return jax.lax.map(body, mapped)
 
     return wrapped
+
+
+def call_in_batches(fn: Callable, batch: int | None, *arrays: Any) -> Any:
+    """``fn(*arrays)`` over their leading axis in calls of ``batch`` rows (all at once where
+    ``batch`` is None), as numpy: every call has the same shape (the last one is filled with
+    the first rows, then cut off), so a jitted ``fn`` compiles once. Used where a CPU batch
+    must stay small: the grasp test of `benchmarks.train_ggcnn` (`GRASP_BATCH` there)."""
+    total = len(arrays[0])
+    batch = total if batch is None else min(int(batch), total)
+    pad = -total % batch
+    arrays = tuple(jax.numpy.concatenate([x, x[:pad]]) if pad else x for x in arrays)
+    parts = [
+        jax.device_get(fn(*(x[i : i + batch] for x in arrays)))
+        for i in range(0, total + pad, batch)
+    ]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:total], *parts)
 
 
 def model_picker(model: mjx.Model, axes: mjx.Model) -> Callable[[Any], mjx.Model]:

@@ -248,6 +248,7 @@ def test_train_ggcnn_refuses_bad_input(tmp_path, capsys):
         (["--out", tmp_path / "d", "--robot", "ur5"], "--robot"),
         (["--out", tmp_path / "e", "--measure", tmp_path / "none"], "--measure"),
         (["--out", tmp_path / "f", "--parts", "images,videos"], "--parts"),
+        (["--out", tmp_path / "g", "--grasp-batch", "0"], "--grasp-batch"),
     ):
         with pytest.raises(SystemExit) as exit_:
             tg.main([str(a) for a in argv])

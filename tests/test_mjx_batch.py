@@ -73,3 +73,24 @@ def test_batched_step_matches_c_mujoco_and_compiles_once(franka_batch):
     # vmap and lax.map are two float32 programs of the same steps, which XLA may round
     # differently: each is within QPOS_TOL of the float64 reference above, and so is the gap.
     np.testing.assert_allclose(results["vmap"].qpos, results["map"].qpos, atol=QPOS_TOL)
+
+
+def test_call_in_batches_is_one_call_in_pieces_of_one_shape():
+    from envs.batching import call_in_batches
+
+    shapes = []
+
+    @jax.jit
+    def fn(x, k):
+        shapes.append(x.shape)  # runs once per trace
+        return {"twice": 2 * x, "key": jax.random.key_data(k)}
+
+    x = jnp.arange(10.0)
+    keys = jax.random.split(jax.random.key(0), 10)
+    whole = call_in_batches(fn, None, x, keys)
+    pieces = call_in_batches(fn, 4, x, keys)  # 4 + 4 + (2 and 2 filled in)
+    assert shapes == [(10,), (4,)]  # one compile for every piece
+    for name in ("twice", "key"):
+        np.testing.assert_array_equal(pieces[name], whole[name])
+    assert pieces["twice"].shape == (10,) and isinstance(pieces["twice"], np.ndarray)
+    np.testing.assert_array_equal(call_in_batches(fn, 64, x, keys)["twice"], whole["twice"])

@@ -210,7 +210,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="episode keys (default 0)")
     p.add_argument("--max-steps", type=int, help="episode length limit (default: the task's)")
     p.add_argument(
-        "--batch", type=int, help="episodes per compiled call (default 64 CPU, 4096 GPU)"
+        "--batch",
+        type=int,
+        help="episodes per compiled call (default 64 CPU, 4096 GPU; on CPU keep it under about "
+        "180: the README's performance notes say why)",
     )
     p.add_argument(
         "--checkpoint", help="diffusion policy (default results/policies/TASK/diffusion)"

@@ -293,3 +293,9 @@ def test_the_grasp_test_looks_from_above_the_nominal_grasp(block_env):
     # Measured: 1-2 grasp pixels at the start, 16 (G0) and 7-8 (G1, its fingers in the view)
     # at the look pose.
     assert (at_look >= 5).all() and at_look.sum() > 4 * at_start.sum(), (at_start, at_look)
+
+
+def test_grasp_batch_defaults_to_64_on_cpu_and_all_on_gpu():
+    assert tg.grasp_batch(None, "cpu") == 64 == tg.GRASP_BATCH["cpu"]
+    assert tg.grasp_batch(None, "gpu") is None  # one call for every episode
+    assert tg.grasp_batch(8, "cpu") == 8 and tg.grasp_batch(8, "gpu") == 8

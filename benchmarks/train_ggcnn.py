@@ -110,13 +110,14 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _objects(flag: str, value: str) -> tuple[str, ...]:
+def _names(flag: str, value: str, allowed) -> tuple[str, ...]:
+    """A non-empty comma list of distinct names from ``allowed``, or the one-line refusal."""
     names = tuple(v.strip() for v in value.split(",") if v.strip())
-    bad = [n for n in names if n not in OBJECT_SCENES]
+    bad = [n for n in names if n not in allowed]
     if bad or not names or len(set(names)) != len(names):
         _fail(
             f"{flag}={value!r} is out of range: allowed a comma list of distinct "
-            f"{', '.join(OBJECT_SCENES)}"
+            f"{', '.join(allowed)}"
         )
     return names
 
@@ -127,8 +128,8 @@ def check_args(args: argparse.Namespace) -> dict:
 
     if args.robot not in ROBOTS:
         _fail(f"--robot={args.robot!r} is unknown: allowed {', '.join(ROBOTS)}")
-    train = _objects("--train-objects", args.train_objects)
-    test = _objects("--test-objects", args.test_objects) if args.test_objects else ()
+    train = _names("--train-objects", args.train_objects, OBJECT_SCENES)
+    test = _names("--test-objects", args.test_objects, OBJECT_SCENES) if args.test_objects else ()
     grippers = tuple(g.strip() for g in args.test_grippers.split(",") if g.strip())
     bad = [g for g in grippers if g not in GRIPPERS or g == "G0"]
     if bad:
@@ -153,9 +154,7 @@ def check_args(args: argparse.Namespace) -> dict:
             check_range("--max-steps", args.max_steps, 1, 10_000, integer=True)
     except ValueError as err:
         _fail(str(err))
-    parts = tuple(v.strip() for v in args.parts.split(",") if v.strip())
-    if not parts or len(set(parts)) != len(parts) or any(v not in PARTS for v in parts):
-        _fail(f"--parts={args.parts!r} is out of range: allowed a comma list of {', '.join(PARTS)}")
+    parts = _names("--parts", args.parts, PARTS)
     check_output_dir("--out", Path(args.out))
     trained = None
     if args.measure is not None:
@@ -180,20 +179,17 @@ def _env(robot: str, obj: str, grippers: tuple[str, ...]):
 
 def render_views(env, config, n: int, chunk: int, key, gripper: int = 0):
     """n labelled views of ``env`` with gripper ``gripper`` (numpy): depth [n, H, W], labels
-    {..: [n, H, W]}, info {..: [n, ...]}; one compiled program serves every gripper."""
+    {..: [n, H, W]}, info {..: [n, ...]}, ``chunk`` views a call; one compiled program serves
+    every gripper."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
+    from envs.batching import call_in_batches
     from envs.grasp_views import grasp_facts
 
-    facts = grasp_facts(env)
-    fn = _view_program(env, config.camera, facts)
-    parts = []
-    for first in range(0, n, chunk):
-        keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(first, first + chunk))
-        parts.append(jax.device_get(fn(keys, jnp.full((chunk,), gripper, jnp.int32))))
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *parts)
+    fn = _view_program(env, config.camera, grasp_facts(env))
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+    return call_in_batches(fn, chunk, keys, jnp.full((n,), gripper, jnp.int32))
 
 
 @functools.cache

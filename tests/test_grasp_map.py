@@ -2,7 +2,6 @@
 points into the hand-eye image against its inverse, the grasp labels against C MuJoCo's ray
 casts, and a GG-CNN that learns from labelled views (CPU, a 16 x 16 hand-eye camera)."""
 
-import os
 
 import jax
 import jax.numpy as jnp
@@ -151,7 +150,7 @@ def test_labels_of_the_unchanged_block_match_c_mujoco(block_env):
     assert got[inside].all() and not got[outside].any()
 
 
-def test_ggcnn_learns_and_saves(tmp_path, views):
+def test_ggcnn_learns_and_saves(tmp_path, views, monkeypatch):
     depth, labels, _ = views
     args = type(
         "Args",
@@ -190,12 +189,8 @@ def test_ggcnn_learns_and_saves(tmp_path, views):
     (tmp_path / "net" / "log.jsonl").write_text('{"step": 100}\n')
     argv = ["--measure", "net", "--out", "net", "--train-objects", "block", "--test-objects", ""]
     argv += ["--test-grippers", "", "--test-views", "2", "--episodes", "0"]
-    cwd = os.getcwd()
-    try:
-        os.chdir(tmp_path)
-        assert tg.main(argv) == 0
-    finally:
-        os.chdir(cwd)
+    monkeypatch.chdir(tmp_path)  # the relative paths above
+    assert tg.main(argv) == 0
     config, again, card = ggcnn.load(tmp_path / "net")
     assert config == TINY_MAP and card["training"]["steps"] == 200
     assert list(card["measured"]["images"]) == ["block/G0"] and "training_device" in card
@@ -205,11 +200,7 @@ def test_ggcnn_learns_and_saves(tmp_path, views):
     card["measured_on"] = {"images": "another device"}
     ggcnn.save(tmp_path / "net", config, again, card)
     kept = [*argv[:3], "again", *argv[4:], "--parts", "grasps"]
-    try:
-        os.chdir(tmp_path)
-        assert tg.main(kept) == 0
-    finally:
-        os.chdir(cwd)
+    assert tg.main(kept) == 0
     _, _, card2 = ggcnn.load(tmp_path / "again")
     assert card2["measured"]["images"] == card["measured"]["images"]
     assert card2["measured_on"] == {"images": "another device"}

@@ -331,10 +331,12 @@ def grasp_at_centroid(
     max_steps: int | None,
     grippers: int,
     batch: int | None = None,
+    progress=None,
 ):
     """The scripted expert grasping at the G*prob centroid's point, ``episodes`` per gripper
     of ``env``'s batch (one compiled program, called on ``batch`` episodes at a time; all at
-    once by default): outcome counts per gripper index."""
+    once by default; ``progress(done, total)`` after each call): outcome counts per gripper
+    index."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -368,7 +370,8 @@ def grasp_at_centroid(
     rngs = jax.random.split(jax.random.key(seed + 1), episodes)
     rngs = jnp.tile(rngs, (grippers, 1)) if rngs.ndim == 2 else jnp.tile(rngs, grippers)
     which = jnp.repeat(jnp.arange(grippers, dtype=jnp.int32), episodes)
-    outcome, found, err = call_in_batches(jax.jit(jax.vmap(episode)), batch, rngs, which)
+    run = jax.jit(jax.vmap(episode))
+    outcome, found, err = call_in_batches(run, batch, rngs, which, progress=progress)
     results = []
     for g in range(grippers):
         sel = slice(g * episodes, (g + 1) * episodes)
@@ -442,7 +445,7 @@ def main(argv: list[str] | None = None) -> int:
             say(f"{name}: {results['images'][name]}")
         if args.episodes and "grasps" in parts:
             t = time.perf_counter()
-            say(f"scripted grasps at the centroid, {obj}: compiling and running")
+            say(f"scripted grasps at the centroid, {obj}: compiling and running (a line a call)")
             per = grasp_at_centroid(
                 envs[obj],
                 config,
@@ -452,6 +455,9 @@ def main(argv: list[str] | None = None) -> int:
                 args.max_steps,
                 len(grippers),
                 grasp_batch(args.grasp_batch, jax.default_backend()),
+                progress=lambda done, total, t=t: say(
+                    f"  {done}/{total} grasp episodes ({time.perf_counter() - t:.1f} s)"
+                ),
             )
             for gripper, res in zip(grippers, per, strict=True):
                 results["grasps"][f"{obj}/{gripper}"] = res

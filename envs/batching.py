@@ -228,19 +228,26 @@ def batched(fn: Callable, in_axes: int | None | tuple = 0, *, mode: str | None =
     return wrapped
 
 
-def call_in_batches(fn: Callable, batch: int | None, *arrays: Any) -> Any:
+def call_in_batches(
+    fn: Callable,
+    batch: int | None,
+    *arrays: Any,
+    progress: Callable[[int, int], None] | None = None,
+) -> Any:
     """``fn(*arrays)`` over their leading axis in calls of ``batch`` rows (all at once where
     ``batch`` is None), as numpy: every call has the same shape (the last one is filled with
-    the first rows, then cut off), so a jitted ``fn`` compiles once. Used where a CPU batch
-    must stay small: the grasp test of `benchmarks.train_ggcnn` (`GRASP_BATCH` there)."""
+    the first rows, then cut off), so a jitted ``fn`` compiles once. ``progress(done, total)``
+    runs after each call. Used where a CPU batch must stay small: the grasp test of
+    `benchmarks.train_ggcnn` (`GRASP_BATCH` there) and its view rendering."""
     total = len(arrays[0])
     batch = total if batch is None else min(int(batch), total)
     pad = -total % batch
     arrays = tuple(jax.numpy.concatenate([x, x[:pad]]) if pad else x for x in arrays)
-    parts = [
-        jax.device_get(fn(*(x[i : i + batch] for x in arrays)))
-        for i in range(0, total + pad, batch)
-    ]
+    parts = []
+    for i in range(0, total + pad, batch):
+        parts.append(jax.device_get(fn(*(x[i : i + batch] for x in arrays))))
+        if progress is not None:
+            progress(min(i + batch, total), total)
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:total], *parts)
 
 

@@ -88,7 +88,9 @@ def test_call_in_batches_is_one_call_in_pieces_of_one_shape():
     x = jnp.arange(10.0)
     keys = jax.random.split(jax.random.key(0), 10)
     whole = call_in_batches(fn, None, x, keys)
-    pieces = call_in_batches(fn, 4, x, keys)  # 4 + 4 + (2 and 2 filled in)
+    seen = []
+    pieces = call_in_batches(fn, 4, x, keys, progress=lambda d, t: seen.append((d, t)))
+    assert seen == [(4, 10), (8, 10), (10, 10)]  # 4 + 4 + (2 and 2 filled in)
     assert shapes == [(10,), (4,)]  # one compile for every piece
     for name in ("twice", "key"):
         np.testing.assert_array_equal(pieces[name], whole[name])

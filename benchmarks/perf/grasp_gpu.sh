@@ -7,6 +7,9 @@
 #   bash benchmarks/perf/grasp_gpu.sh case1 WORK OUT   # Table I case 1 with every paper row
 #   bash benchmarks/perf/grasp_gpu.sh case2 WORK OUT   # case 2 (the unseen banana)
 #   bash benchmarks/perf/grasp_gpu.sh case3 WORK OUT   # case 3 (Kuka, 22 cm platform)
+#   bash benchmarks/perf/grasp_gpu.sh cases WORK OUT   # the three cases side by side
+#   bash benchmarks/perf/grasp_gpu.sh rest WORK OUT    # what the first run (git d796e53) left:
+#                                                      # train, then cases, with GGCNN's map
 #   bash benchmarks/perf/grasp_gpu.sh all WORK OUT     # all five: ggcnn, train, then the
 #                                                      # three cases side by side on the card;
 #                                                      # with GGCNN set (a trained one, e.g.
@@ -73,25 +76,17 @@ case "$part" in
     python -m benchmarks.sweep --task pick_place $scene --methods "$ROWS" \
       --ours-checkpoint "$OURS_POLICY" --episodes "$EPISODES" --out "$out/${part}_vision.csv"
     ;;
-  all)
+  cases)
     self=${BASH_SOURCE[0]}
-    if [ -n "${GGCNN:-}" ]; then
-      bash "$self" measure "$work" "$out" > "$out/measure.log" 2>&1 &
-      measuring=$!
-      bash "$self" train "$work" "$out"
-    else
-      bash "$self" ggcnn "$work" "$out"
-      bash "$self" train "$work" "$out"
-    fi
     # The three sweeps share the card, each allocating as it goes, and their compiles (on
     # the host's cores) overlap the others' episodes. A sweep that fails beside the others
     # (out of memory, say) resumes alone afterwards from the cells it finished.
     pids=()
+    status=0
     for c in case1 case2 case3; do
       XLA_PYTHON_CLIENT_PREALLOCATE=false bash "$self" "$c" "$work" "$out" > "$out/$c.log" 2>&1 &
       pids+=($!)
     done
-    status=0
     for i in 0 1 2; do
       c=case$((i + 1))
       if wait "${pids[$i]}"; then
@@ -103,6 +98,26 @@ case "$part" in
         tail -n 25 "$out/$c.alone.log"
       fi
     done
+    exit "$status"
+    ;;
+  rest)
+    self=${BASH_SOURCE[0]}
+    : "${GGCNN:?rest needs GGCNN, a trained GG-CNN (e.g. results/policies/grasp/ggcnn)}"
+    bash "$self" train "$work" "$out"
+    bash "$self" cases "$work" "$out"
+    ;;
+  all)
+    self=${BASH_SOURCE[0]}
+    if [ -n "${GGCNN:-}" ]; then
+      bash "$self" measure "$work" "$out" > "$out/measure.log" 2>&1 &
+      measuring=$!
+      bash "$self" train "$work" "$out"
+    else
+      bash "$self" ggcnn "$work" "$out"
+      bash "$self" train "$work" "$out"
+    fi
+    status=0
+    bash "$self" cases "$work" "$out" || status=1
     if [ -n "${measuring:-}" ]; then
       if wait "$measuring"; then echo "== measure ok"; else echo "== measure failed"; status=1; fi
       tail -n 40 "$out/measure.log"
@@ -110,7 +125,7 @@ case "$part" in
     exit "$status"
     ;;
   *)
-    echo "unknown part $part: ggcnn, measure, train, case1, case2, case3 or all" >&2
+    echo "unknown part $part: ggcnn, measure, train, case1, case2, case3, cases, rest or all" >&2
     exit 2
     ;;
 esac

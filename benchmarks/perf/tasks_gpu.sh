@@ -16,8 +16,9 @@
 #                                                     # servos: which cells the controller moves
 #   bash benchmarks/perf/tasks_gpu.sh rest WORK OUT   # what the first run (git d796e53) left:
 #                                                     # pour_default trained alone, then pour
-#                                                     # with it (and the tilt figures with and
-#                                                     # without eq. 2) beside rerun
+#                                                     # with every method beside the tilt
+#                                                     # figures with and without eq. 2, then
+#                                                     # rerun
 #
 # `all` runs past one call's 10 minutes; start it with benchmarks/perf/detached.sh:
 #   bash benchmarks/perf/detached.sh start /tmp/work bash benchmarks/perf/tasks_gpu.sh all /tmp/work /tmp/work/out
@@ -205,23 +206,24 @@ case "$part" in
       # shellcheck disable=SC2086
       train pour_default --task pour --data "$POUR_DATA" --config default --steps "$STEPS" $COMMON
     fi
-    POUR_POLICY=pour_default bash "$self" pour "$work" "$out" > "$out/pour.log" 2>&1 &
-    p1=$!
-    bash "$self" rerun "$work" "$out" > "$out/rerun.log" 2>&1 &
-    p2=$!
     status=0
-    wait "$p1" || status=1
-    # the tilt map (eq. 2) at work: the same episode with and without it, Franka G2 and G5
+    # the tilt map (eq. 2) at work: the same episode with and without it, Franka G2 and G5,
+    # the four small programs beside the every-method sweep (the longest part)
+    figs=()
     for g in G2 G5; do
       for map in on off; do
         # shellcheck disable=SC2086
         python -m benchmarks.tools.plot_trajectory --task pour --robot franka --gripper "$g" \
           --methods dp_adapt,dp_ap --rotation-map "$map" $(pour_opts pour_default) \
           --policy "$work/pour_default" --out "$out/pour_franka_${g}_rotation_${map}.png" \
-          >> "$out/rotation.log" 2>&1 || status=1
+          > "$out/rotation_${g}_${map}.log" 2>&1 &
+        figs+=($!)
       done
     done
-    wait "$p2" || status=1
+    POUR_POLICY=pour_default bash "$self" pour "$work" "$out" > "$out/pour.log" 2>&1 || status=1
+    for pid in "${figs[@]}"; do wait "$pid" || status=1; done
+    # last: the cubic reruns, which only inform the flip of the defaults
+    bash "$self" rerun "$work" "$out" > "$out/rerun.log" 2>&1 || status=1
     tail -n 30 "$out/pour.log" "$out/rerun.log"
     exit "$status"
     ;;

@@ -195,7 +195,14 @@ case "$part" in
     done
     status=0
     for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+    # which cells moved, against the shipped sweep of each
+    for name in case1 case3 push_franka push_kuka heatmap; do
+      [ -f "$out/${name}_cubic.csv" ] || continue
+      python -m benchmarks.tools.compare_sweeps "results/sweeps/$name.csv" \
+        "$out/${name}_cubic.csv" --out "$out/${name}_cubic_vs_shipped.md" || status=1
+    done
     tail -n 14 "$out"/*_cubic.md
+    grep -h "cells in both" "$out"/*_cubic_vs_shipped.md || true
     exit "$status"
     ;;
   rest)

@@ -159,11 +159,22 @@ def _groups(rows: Sequence[dict]) -> dict[tuple, list[dict]]:
     return groups
 
 
-def _entry(r: dict | None, n_format: str = " (n={})") -> str:
+def entry(r: dict | None, n_format: str = " (n={})") -> str:
+    """A cell's success rate (%) with its Wilson interval and episode count; "" for None."""
     if r is None:
         return ""
     rate, low, high = (100 * float(r[f]) for f in ("success_rate", "ci_low", "ci_high"))
     return f"{rate:.0f} [{low:.0f}, {high:.0f}]" + n_format.format(r["episodes"])
+
+
+def dominant_failure(r: dict) -> str:
+    """A cell's most frequent failure as "name count" (the first of `OUTCOME_FIELDS` on a
+    tie), or "" where every episode succeeded."""
+    counts = {f: int(r[f]) for f in OUTCOME_FIELDS if int(r[f])}
+    if not counts:
+        return ""
+    top = max(counts, key=counts.get)
+    return f"{top} {counts[top]}"
 
 
 def _cm_labels(lengths: Sequence[float], decimals: int) -> list[str]:
@@ -187,7 +198,7 @@ def _grid_tables(group: Sequence[dict], methods: list[str]) -> list[str]:
         out.append("| w \\ d | " + " | ".join(_cm_labels(ds, 0)) + " |")
         out.append("|---|" + "---|" * len(ds))
         for w, label in zip(ws, _cm_labels(ws, 1), strict=True):
-            entries = [_entry(cells.get((m, d, w)), " n={}") for d in ds]
+            entries = [entry(cells.get((m, d, w)), " n={}") for d in ds]
             out.append(f"| {label} | " + " | ".join(entries) + " |")
         out.append("")
     return out
@@ -227,7 +238,7 @@ def markdown(rows: Sequence[dict], options: dict | None = None) -> str:
             out.append("| method | " + " | ".join(grippers) + " |")
             out.append("|---|" + "---|" * len(grippers))
             for m in methods:
-                entries = [_entry(cells.get((m, g))) for g in grippers]
+                entries = [entry(cells.get((m, g))) for g in grippers]
                 out.append(f"| {m} | " + " | ".join(entries) + " |")
         episodes = sum(int(r["episodes"]) for r in group)
         device = _ordered(r["device"] for r in group)
@@ -245,10 +256,9 @@ def markdown(rows: Sequence[dict], options: dict | None = None) -> str:
                 r = cells.get((m, g))
                 if r is None:
                     continue
-                counts = {f: int(r[f]) for f in OUTCOME_FIELDS if int(r[f])}
-                if counts:
-                    top = max(counts, key=counts.get)
-                    failures.append(f"{m}/{g}: {top} {counts[top]}")
+                top = dominant_failure(r)
+                if top:
+                    failures.append(f"{m}/{g}: {top}")
         if failures:
             out.append("Dominant failure per cell: " + "; ".join(failures) + ".\n")
         broken = [

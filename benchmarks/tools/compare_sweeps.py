@@ -50,15 +50,6 @@ def fisher_p(s1: int, n1: int, s2: int, n2: int) -> float:
     return float(fisher_exact([[s1, n1 - s1], [s2, n2 - s2]]).pvalue)
 
 
-def dominant_failure(row: dict) -> str:
-    """The most frequent failure of a cell as ``name count``, or "-" with none."""
-    from benchmarks.report import OUTCOME_FIELDS
-
-    counts = [(int(row[f]), f) for f in OUTCOME_FIELDS]
-    n, name = max(counts, key=lambda c: (c[0], -OUTCOME_FIELDS.index(c[1])))
-    return f"{name} {n}" if n else "-"
-
-
 def compare(before: list[dict], after: list[dict], alpha: float = 0.05) -> dict:
     """The cells of both (in ``after``'s order) with their comparison, and those in one."""
     from benchmarks.report import row_key
@@ -90,11 +81,6 @@ def _label(row: dict, show_scene: bool) -> str:
     return f"{scene}{row['gripper']}, `{row['method']}`"
 
 
-def _rate(row: dict) -> str:
-    rate, lo, hi = (100 * float(row[f]) for f in ("success_rate", "ci_low", "ci_high"))
-    return f"{rate:.0f} [{lo:.0f}, {hi:.0f}] (n={row['episodes']})"
-
-
 def _points(fraction: float) -> str:
     """A signed change in percentage points, rounded (no "-0")."""
     return f"{int(round(100 * fraction)):+d}"
@@ -122,6 +108,8 @@ def _source(path: Path, rows: list[dict]) -> str:
 def markdown(result: dict, paths: tuple[Path, Path], rows: tuple[list, list]) -> str:
     """The comparison as Markdown: a header naming both files, one table row per cell, the
     count of moved cells against chance, and the cells in one file only."""
+    from benchmarks.report import dominant_failure, entry
+
     cells, alpha = result["cells"], result["alpha"]
     scenes = {tuple(c["after"][f] for f in SCENE_FIELDS) for c in cells}
     show_scene = len(scenes) > 1
@@ -136,9 +124,9 @@ def markdown(result: dict, paths: tuple[Path, Path], rows: tuple[list, list]) ->
         a, b = c["before"], c["after"]
         change = f"{_points(c['change'])} [{_points(c['low'])}, {_points(c['high'])}]"
         lines.append(
-            f"| {_label(b, show_scene)} | {_rate(a)} | {_rate(b)} | {change} | {c['p']:.3g} | "
-            f"{'**yes**' if c['moved'] else 'no'} | {dominant_failure(a)} -> "
-            f"{dominant_failure(b)} |"
+            f"| {_label(b, show_scene)} | {entry(a)} | {entry(b)} | {change} | {c['p']:.3g} | "
+            f"{'**yes**' if c['moved'] else 'no'} | {dominant_failure(a) or '-'} -> "
+            f"{dominant_failure(b) or '-'} |"
         )
     moved = sum(c["moved"] for c in cells)
     lines += [

@@ -38,6 +38,7 @@ EPISODES=${EPISODES:-100} GRIPPERS1=${GRIPPERS1:-G0,G1,G2,G3,G4,G5}
 DATA=${DATA:-results/datasets/pick_place_g0_states}
 ROWS=dp,dp_ap,dp3,dp3_ap,ours_wo_ap,ours,bc,oracle
 mkdir -p "$work" "$out"
+self=${BASH_SOURCE[0]}
 if [ -z "${OURS_POLICY:-}" ]; then
   if [ -d "$work/ours" ]; then OURS_POLICY=$work/ours; else OURS_POLICY=results/policies/pick_place/ours; fi
 fi
@@ -77,7 +78,6 @@ case "$part" in
       --ours-checkpoint "$OURS_POLICY" --episodes "$EPISODES" --out "$out/${part}_vision.csv"
     ;;
   cases)
-    self=${BASH_SOURCE[0]}
     # The three sweeps share the card, each allocating as it goes, and their compiles (on
     # the host's cores) overlap the others' episodes. A sweep that fails beside the others
     # (out of memory, say) resumes alone afterwards from the cells it finished.
@@ -101,13 +101,11 @@ case "$part" in
     exit "$status"
     ;;
   rest)
-    self=${BASH_SOURCE[0]}
     : "${GGCNN:?rest needs GGCNN, a trained GG-CNN (e.g. results/policies/grasp/ggcnn)}"
     bash "$self" train "$work" "$out"
     bash "$self" cases "$work" "$out"
     ;;
   all)
-    self=${BASH_SOURCE[0]}
     if [ -n "${GGCNN:-}" ]; then
       bash "$self" measure "$work" "$out" > "$out/measure.log" 2>&1 &
       measuring=$!

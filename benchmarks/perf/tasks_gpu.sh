@@ -14,11 +14,18 @@
 #   bash benchmarks/perf/tasks_gpu.sh rerun WORK OUT  # the shipped policies' case 1, case 3,
 #                                                     # push and heatmap sweeps again with cubic
 #                                                     # servos: which cells the controller moves
-#   bash benchmarks/perf/tasks_gpu.sh rest WORK OUT   # what the first run (git d796e53) left:
-#                                                     # pour_default trained alone, then pour
-#                                                     # with every method beside the tilt
-#                                                     # figures with and without eq. 2, then
-#                                                     # rerun
+#   bash benchmarks/perf/tasks_gpu.sh pick WORK OUT   # pick-and-place retrained on cubic-servo
+#                                                     # demonstrations (diffusion and BC), then
+#                                                     # case 1 and case 3 with them, compared
+#                                                     # with the shipped sweeps
+#   bash benchmarks/perf/tasks_gpu.sh heatmap WORK OUT  # the gripper heatmap with `pick`'s policy
+#   bash benchmarks/perf/tasks_gpu.sh rest WORK OUT   # what the first run (git d796e53) left, and
+#                                                     # the pick-and-place policies for the cubic
+#                                                     # default: pour_default and pick's two
+#                                                     # trained side by side; then pour with every
+#                                                     # method, the tilt figures with and without
+#                                                     # eq. 2 and pick's cases side by side; last
+#                                                     # the heatmap
 #
 # `all` runs past one call's 10 minutes; start it with benchmarks/perf/detached.sh:
 #   bash benchmarks/perf/detached.sh start /tmp/work bash benchmarks/perf/tasks_gpu.sh all /tmp/work /tmp/work/out
@@ -34,7 +41,8 @@
 # Sizes shrink for a CPU rehearsal through the environment: STEPS (pour diffusion training
 # steps, 18000), PUSH_STEPS (8000), BC_STEPS (20000), BATCH (2048), EPISODES (100 per cell),
 # POUR_DATA (results/datasets/pour_g0_cubic), RETURN_DATA (results/datasets/pour_g0_return),
-# PUSH_DATA (results/datasets/push_g0_above),
+# PUSH_DATA (results/datasets/push_g0_above), PICK_DATA (results/datasets/pick_place_g0_cubic),
+# PICK_STEPS (18000), HEATMAP_GRID (the shipped heatmap's),
 # METHODS (all nine rows), POUR_FRANKA (G0,G2,G5), POUR_KUKA (G5,G6), PUSH_FRANKA
 # (G0,G1,G2,G5), PUSH_KUKA (G5,G6).
 set -euo pipefail
@@ -53,6 +61,8 @@ PUSH_OPTS="--option servo=cubic --start-pose tcp --max-steps 56"
 PUSH_FIG_OPTS="--option servo=cubic --option start_pose=tcp --max-steps 56"
 ALL=${METHODS:-dp,dp_adapt,dp_proj,dp_ap,dp_ap_posthoc,dp_ap_all,dp_guided,bc,oracle}
 POUR_FRANKA=${POUR_FRANKA:-G0,G2,G5} POUR_KUKA=${POUR_KUKA:-G5,G6}
+PICK_DATA=${PICK_DATA:-results/datasets/pick_place_g0_cubic} PICK_STEPS=${PICK_STEPS:-18000}
+HEATMAP_GRID=${HEATMAP_GRID:-}
 PUSH_FRANKA=${PUSH_FRANKA:-G0,G1,G2,G5} PUSH_KUKA=${PUSH_KUKA:-G5,G6}
 mkdir -p "$work" "$out"
 self=${BASH_SOURCE[0]}
@@ -205,15 +215,68 @@ case "$part" in
     grep -h "cells in both" "$out"/*_cubic_vs_shipped.md || true
     exit "$status"
     ;;
+  pick|pick_train)
+    # pick-and-place's policies retrained on demonstrations collected with the cubic servos
+    # (the shipped ones learnt the hold servos' motion), as the shipped ones were trained
+    echo "== pick-and-place policies on cubic-servo demonstrations $(date +%T)"
+    # shellcheck disable=SC2086
+    {
+      [ -d "$work/pick_cubic" ] || train pick_cubic --task pick_place --data "$PICK_DATA"         --config small --steps "$PICK_STEPS" $COMMON &
+      [ -d "$work/pick_bc_cubic" ] || train pick_bc_cubic --task pick_place --data "$PICK_DATA"         --config small --policy bc --steps "$BC_STEPS" &
+      wait
+    }
+    for name in pick_cubic pick_bc_cubic; do
+      [ -d "$work/$name" ] || { echo "== $name did not train; its log ends:"; tail -n 5 "$out/train_$name.log"; exit 1; }
+    done
+    tar -czf "$out/pick_policies.tar.gz" -C "$work" pick_cubic pick_bc_cubic
+    [ "$part" = pick_train ] && exit 0
+    echo "== case 1 and case 3 with them $(date +%T)"
+    pids=()
+    for name in case1 case3; do
+      args=$(python -c "from benchmarks import reproduce; print(reproduce.EXPERIMENTS['$name'][0])")
+      # shellcheck disable=SC2086
+      python -m benchmarks.sweep $args --option servo=cubic --checkpoint "$work/pick_cubic" \
+        --bc-checkpoint "$work/pick_bc_cubic" --episodes "$EPISODES" --seed 0 --quiet \
+        --out "$out/${name}_retrained_cubic.csv" > "$out/pick_$name.log" 2>&1 &
+      pids+=($!)
+    done
+    status=0
+    for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+    for name in case1 case3; do
+      [ -f "$out/${name}_retrained_cubic.csv" ] || continue
+      python -m benchmarks.tools.compare_sweeps "results/sweeps/$name.csv" \
+        "$out/${name}_retrained_cubic.csv" --out "$out/${name}_retrained_cubic_vs_shipped.md" \
+        || status=1
+    done
+    tail -n 14 "$out"/case*_retrained_cubic.md
+    exit "$status"
+    ;;
+  heatmap)
+    echo "== the heatmap with the cubic-servo policy $(date +%T)"
+    args=$(python -c "from benchmarks import reproduce; print(reproduce.EXPERIMENTS['heatmap'][0])")
+    if [ -n "$HEATMAP_GRID" ]; then  # a smaller grid for a rehearsal
+      args=$(echo "$args" | sed "s/--grid [^ ]*/--grid $HEATMAP_GRID/")
+    fi
+    # shellcheck disable=SC2086
+    python -m benchmarks.sweep $args --option servo=cubic --checkpoint "$work/pick_cubic" \
+      --episodes "$EPISODES" --seed 0 --quiet --out "$out/heatmap_retrained_cubic.csv"
+    python -m benchmarks.tools.compare_sweeps results/sweeps/heatmap.csv \
+      "$out/heatmap_retrained_cubic.csv" --out "$out/heatmap_retrained_cubic_vs_shipped.md"
+    ;;
   rest)
-    echo "== the rest of the first run $(date +%T)"
+    echo "== the rest of the first run, and pick-and-place for the cubic default $(date +%T)"
     # pour's BC is shipped (results/policies/pour/bc_cubic); the default network is not
     [ -d "$work/pour_bc" ] || cp -r results/policies/pour/bc_cubic "$work/pour_bc"
+    status=0
+    bash "$self" pick_train "$work" "$out" > "$out/pick_train.log" 2>&1 &
+    pick=$!
     if [ ! -d "$work/pour_default" ]; then
       # shellcheck disable=SC2086
       train pour_default --task pour --data "$POUR_DATA" --config default --steps "$STEPS" $COMMON
     fi
-    status=0
+    wait "$pick" || status=1
+    bash "$self" pick "$work" "$out" > "$out/pick.log" 2>&1 &
+    pick=$!
     # the tilt map (eq. 2) at work: the same episode with and without it, Franka G2 and G5,
     # the four small programs beside the every-method sweep (the longest part)
     figs=()
@@ -229,13 +292,14 @@ case "$part" in
     done
     POUR_POLICY=pour_default bash "$self" pour "$work" "$out" > "$out/pour.log" 2>&1 || status=1
     for pid in "${figs[@]}"; do wait "$pid" || status=1; done
-    # last: the cubic reruns, which only inform the flip of the defaults
-    bash "$self" rerun "$work" "$out" > "$out/rerun.log" 2>&1 || status=1
-    tail -n 30 "$out/pour.log" "$out/rerun.log"
+    wait "$pick" || status=1
+    # last: the heatmap (16,000 episodes) with the retrained policy
+    bash "$self" heatmap "$work" "$out" > "$out/heatmap.log" 2>&1 || status=1
+    tail -n 30 "$out/pour.log" "$out/pick.log" "$out/heatmap.log"
     exit "$status"
     ;;
   *)
-    echo "unknown part $part: train, base, pour, push, all, rerun or rest" >&2
+    echo "unknown part $part: train, base, pour, push, all, rerun, pick, heatmap or rest" >&2
     exit 2
     ;;
 esac

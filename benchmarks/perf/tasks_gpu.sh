@@ -228,7 +228,9 @@ case "$part" in
     for name in pick_cubic pick_bc_cubic; do
       [ -d "$work/$name" ] || { echo "== $name did not train; its log ends:"; tail -n 5 "$out/train_$name.log"; exit 1; }
     done
-    tar -czf "$out/pick_policies.tar.gz" -C "$work" pick_cubic pick_bc_cubic
+    # named as they ship: results/policies/pick_place/{diffusion_cubic,bc_cubic}
+    tar -czf "$out/pick_policies.tar.gz" -C "$work" \
+      --transform 's,^pick_cubic,diffusion_cubic,;s,^pick_bc_cubic,bc_cubic,' pick_cubic pick_bc_cubic
     [ "$part" = pick_train ] && exit 0
     echo "== case 1 and case 3 with them $(date +%T)"
     pids=()

@@ -221,8 +221,10 @@ case "$part" in
     echo "== pick-and-place policies on cubic-servo demonstrations $(date +%T)"
     # shellcheck disable=SC2086
     {
-      [ -d "$work/pick_cubic" ] || train pick_cubic --task pick_place --data "$PICK_DATA"         --config small --steps "$PICK_STEPS" $COMMON &
-      [ -d "$work/pick_bc_cubic" ] || train pick_bc_cubic --task pick_place --data "$PICK_DATA"         --config small --policy bc --steps "$BC_STEPS" &
+      [ -d "$work/pick_cubic" ] || train pick_cubic --task pick_place --data "$PICK_DATA" \
+        --config small --steps "$PICK_STEPS" $COMMON &
+      [ -d "$work/pick_bc_cubic" ] || train pick_bc_cubic --task pick_place --data "$PICK_DATA" \
+        --config small --policy bc --steps "$BC_STEPS" &
       wait
     }
     for name in pick_cubic pick_bc_cubic; do

@@ -132,6 +132,37 @@ every_method() {
   exit "$status"
 }
 
+# benchmarks.reproduce's experiments NAMES with the cubic servos and the sweep options EXTRA,
+# side by side on the card, each into OUT/<name>_SUFFIX.csv (HEATMAP_GRID shrinks the
+# heatmap's grid), then each compared with its shipped sweep by compare_sweeps; returns 1 if
+# any of them failed. Arguments: SUFFIX EXTRA NAMES...
+cubic_sweeps() {
+  local suffix=$1 extra=$2 name args status=0
+  local pids=()
+  shift 2
+  for name in "$@"; do
+    args=$(python -c "from benchmarks import reproduce; print(reproduce.EXPERIMENTS['$name'][0])")
+    if [ "$name" = heatmap ] && [ -n "$HEATMAP_GRID" ]; then
+      args=$(echo "$args" | sed "s/--grid [^ ]*/--grid $HEATMAP_GRID/")
+    fi
+    # shellcheck disable=SC2086
+    python -m benchmarks.sweep $args --option servo=cubic $extra --episodes "$EPISODES" \
+      --seed 0 --quiet --out "$out/${name}_$suffix.csv" > "$out/${suffix}_$name.log" 2>&1 &
+    pids+=($!)
+  done
+  for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+  for name in "$@"; do  # which cells moved
+    [ -f "$out/${name}_$suffix.csv" ] || continue
+    python -m benchmarks.tools.compare_sweeps "results/sweeps/$name.csv" \
+      "$out/${name}_$suffix.csv" --out "$out/${name}_${suffix}_vs_shipped.md" || status=1
+  done
+  for name in "$@"; do
+    [ -f "$out/${name}_$suffix.md" ] && tail -n 14 "$out/${name}_$suffix.md"
+  done
+  grep -h "cells in both" "$out"/*_"${suffix}"_vs_shipped.md || true
+  return "$status"
+}
+
 case "$part" in
   train)
     echo "== train $(date +%T)"
@@ -194,26 +225,8 @@ case "$part" in
     ;;
   rerun)
     echo "== the shipped results with cubic servos $(date +%T)"
-    pids=()
-    for name in case1 case3 push_franka push_kuka heatmap; do
-      # the experiment's own sweep (benchmarks.reproduce), the servos changed, its own CSV
-      args=$(python -c "from benchmarks import reproduce; print(reproduce.EXPERIMENTS['$name'][0])")
-      # shellcheck disable=SC2086
-      python -m benchmarks.sweep $args --option servo=cubic --episodes "$EPISODES" --seed 0 \
-        --quiet --out "$out/${name}_cubic.csv" > "$out/rerun_$name.log" 2>&1 &
-      pids+=($!)
-    done
-    status=0
-    for pid in "${pids[@]}"; do wait "$pid" || status=1; done
-    # which cells moved, against the shipped sweep of each
-    for name in case1 case3 push_franka push_kuka heatmap; do
-      [ -f "$out/${name}_cubic.csv" ] || continue
-      python -m benchmarks.tools.compare_sweeps "results/sweeps/$name.csv" \
-        "$out/${name}_cubic.csv" --out "$out/${name}_cubic_vs_shipped.md" || status=1
-    done
-    tail -n 14 "$out"/*_cubic.md
-    grep -h "cells in both" "$out"/*_cubic_vs_shipped.md || true
-    exit "$status"
+    cubic_sweeps cubic "" case1 case3 push_franka push_kuka heatmap
+    exit $?
     ;;
   pick|pick_train)
     # pick-and-place's policies retrained on demonstrations collected with the cubic servos
@@ -235,37 +248,14 @@ case "$part" in
       --transform 's,^pick_cubic,diffusion_cubic,;s,^pick_bc_cubic,bc_cubic,' pick_cubic pick_bc_cubic
     [ "$part" = pick_train ] && exit 0
     echo "== case 1 and case 3 with them $(date +%T)"
-    pids=()
-    for name in case1 case3; do
-      args=$(python -c "from benchmarks import reproduce; print(reproduce.EXPERIMENTS['$name'][0])")
-      # shellcheck disable=SC2086
-      python -m benchmarks.sweep $args --option servo=cubic --checkpoint "$work/pick_cubic" \
-        --bc-checkpoint "$work/pick_bc_cubic" --episodes "$EPISODES" --seed 0 --quiet \
-        --out "$out/${name}_retrained_cubic.csv" > "$out/pick_$name.log" 2>&1 &
-      pids+=($!)
-    done
-    status=0
-    for pid in "${pids[@]}"; do wait "$pid" || status=1; done
-    for name in case1 case3; do
-      [ -f "$out/${name}_retrained_cubic.csv" ] || continue
-      python -m benchmarks.tools.compare_sweeps "results/sweeps/$name.csv" \
-        "$out/${name}_retrained_cubic.csv" --out "$out/${name}_retrained_cubic_vs_shipped.md" \
-        || status=1
-    done
-    tail -n 14 "$out"/case*_retrained_cubic.md
-    exit "$status"
+    cubic_sweeps retrained_cubic \
+      "--checkpoint $work/pick_cubic --bc-checkpoint $work/pick_bc_cubic" case1 case3
+    exit $?
     ;;
   heatmap)
     echo "== the heatmap with the cubic-servo policy $(date +%T)"
-    args=$(python -c "from benchmarks import reproduce; print(reproduce.EXPERIMENTS['heatmap'][0])")
-    if [ -n "$HEATMAP_GRID" ]; then  # a smaller grid for a rehearsal
-      args=$(echo "$args" | sed "s/--grid [^ ]*/--grid $HEATMAP_GRID/")
-    fi
-    # shellcheck disable=SC2086
-    python -m benchmarks.sweep $args --option servo=cubic --checkpoint "$work/pick_cubic" \
-      --episodes "$EPISODES" --seed 0 --quiet --out "$out/heatmap_retrained_cubic.csv"
-    python -m benchmarks.tools.compare_sweeps results/sweeps/heatmap.csv \
-      "$out/heatmap_retrained_cubic.csv" --out "$out/heatmap_retrained_cubic_vs_shipped.md"
+    cubic_sweeps retrained_cubic "--checkpoint $work/pick_cubic" heatmap
+    exit $?
     ;;
   rest)
     echo "== the rest of the first run, and pick-and-place for the cubic default $(date +%T)"

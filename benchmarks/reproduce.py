@@ -7,7 +7,8 @@
 Each experiment is one `benchmarks.sweep` call with its own CSV under ``--out-dir`` (so a
 rerun resumes it) plus, for push and pour, the refined-vs-unrefined trajectory figure of
 `benchmarks.tools.plot_trajectory`. The commands are printed before they run, and each output
-regenerates from that command alone.
+regenerates from that command alone. Table I's cases come twice: ``caseN`` with every state
+row, and ``caseN_vision`` with the paper's rows (the point-cloud policies beside the state ones).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 from benchmarks.common import OneLineParser, fail
 
 ALL = "dp,dp_adapt,dp_proj,dp_ap,dp_ap_posthoc,dp_ap_all,dp_guided,bc,oracle"
+TABLE_I = "dp,dp_ap,dp3,dp3_ap,ours_wo_ap,ours,bc,oracle"  # the paper's rows, and the expert
 EXPERIMENTS = {  # name -> (sweep arguments, trajectory figure arguments or None)
     "case1": (
         "--task pick_place --robot franka --object block --platform-h 0.09 "
@@ -37,6 +39,23 @@ EXPERIMENTS = {  # name -> (sweep arguments, trajectory figure arguments or None
     "case3": (
         "--task pick_place --robot kuka --object block --platform-h 0.22 "
         f"--grippers G5,G6 --methods {ALL}",
+        None,
+    ),
+    # Table I with every paper row: the state rows beside the point-cloud policy (DP3) and the
+    # point-cloud policy with the grasp map G*prob (`ours`), all in one program
+    "case1_vision": (
+        "--task pick_place --robot franka --object block --platform-h 0.09 "
+        f"--grippers G0,G1,G2,G3,G4,G5 --methods {TABLE_I}",
+        None,
+    ),
+    "case2_vision": (
+        "--task pick_place --robot franka --object banana --platform-h 0.09 "
+        f"--grippers G0,G1,G2,G3,G4,G5 --methods {TABLE_I}",
+        None,
+    ),
+    "case3_vision": (
+        "--task pick_place --robot kuka --object block --platform-h 0.22 "
+        f"--grippers G5,G6 --methods {TABLE_I}",
         None,
     ),
     "push_franka": (

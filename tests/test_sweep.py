@@ -299,3 +299,21 @@ def test_the_shipped_heatmap_keeps_its_gripper_names_and_resumes(tmp_path):
     rows = report.read_rows(tmp_path / "heatmap.csv")
     assert len(rows) == len(spec.grippers) * len(spec.methods) == 160
     assert {report.row_key(r) for r in rows} == {cell_key(spec, c) for c in cells_of(spec)}
+
+
+@pytest.mark.parametrize("name", ["case1_vision", "case2_vision", "case3_vision"])
+def test_the_shipped_table_i_sweeps_are_their_reproduction_commands(name, tmp_path):
+    """Every paper row of Table I's shipped sweeps is a cell of `benchmarks.reproduce`'s command
+    for it, and the command resumes the shipped file (the settings agree)."""
+    import shutil
+
+    from benchmarks import reproduce
+    from benchmarks.sweep import _parser, build_spec, cell_key, cells_of
+
+    shipped = REPO / "results" / "sweeps" / f"{name}.csv"
+    for path in (shipped, sweep.settings_path(shipped)):
+        shutil.copy(path, tmp_path / path.name)
+    spec = build_spec(_parser().parse_args(reproduce.commands(name, 100, 0, tmp_path)[0][1:]))
+    rows = report.read_rows(tmp_path / f"{name}.csv")
+    assert {report.row_key(r) for r in rows} == {cell_key(spec, c) for c in cells_of(spec)}
+    assert {r["method"] for r in rows} == set(reproduce.TABLE_I.split(","))

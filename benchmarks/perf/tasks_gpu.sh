@@ -19,6 +19,10 @@
 #                                                     # case 1 and case 3 with them, compared
 #                                                     # with the shipped sweeps
 #   bash benchmarks/perf/tasks_gpu.sh heatmap WORK OUT  # the gripper heatmap with `pick`'s policy
+#   bash benchmarks/perf/tasks_gpu.sh last WORK OUT   # what the second run (git 2782b97) left:
+#                                                     # pour_default trained beside the heatmap
+#                                                     # with the shipped diffusion_cubic, then
+#                                                     # pour with every method on the Franka
 #   bash benchmarks/perf/tasks_gpu.sh rest WORK OUT   # what the first run (git d796e53) left, and
 #                                                     # the pick-and-place policies for the cubic
 #                                                     # default: pour_default and pick's two
@@ -60,7 +64,7 @@ POURS="pour_small pour_default pour_return"
 PUSH_OPTS="--option servo=cubic --start-pose tcp --max-steps 56"
 PUSH_FIG_OPTS="--option servo=cubic --option start_pose=tcp --max-steps 56"
 ALL=${METHODS:-dp,dp_adapt,dp_proj,dp_ap,dp_ap_posthoc,dp_ap_all,dp_guided,bc,oracle}
-POUR_FRANKA=${POUR_FRANKA:-G0,G2,G5} POUR_KUKA=${POUR_KUKA:-G5,G6}
+POUR_FRANKA=${POUR_FRANKA-G0,G2,G5} POUR_KUKA=${POUR_KUKA-G5,G6}  # empty: skip that arm
 PICK_DATA=${PICK_DATA:-results/datasets/pick_place_g0_cubic} PICK_STEPS=${PICK_STEPS:-18000}
 HEATMAP_GRID=${HEATMAP_GRID:-}
 PUSH_FRANKA=${PUSH_FRANKA:-G0,G1,G2,G5} PUSH_KUKA=${PUSH_KUKA:-G5,G6}
@@ -114,6 +118,7 @@ every_method() {
   local -A on=([franka]=$7 [kuka]=$8) fig=([franka]=$9 [kuka]=${10})
   local pids=()
   for arm in franka kuka; do
+    [ -n "${on[$arm]}" ] || continue
     # shellcheck disable=SC2086
     python -m benchmarks.sweep --task "$task" --robot "$arm" --grippers "${on[$arm]}" \
       --methods "$ALL" $opts --checkpoint "$work/$policy" --bc-checkpoint "$work/$bc" \
@@ -123,6 +128,7 @@ every_method() {
   done
   for pid in "${pids[@]}"; do wait "$pid" || status=1; done
   for arm in franka kuka; do
+    [ -n "${on[$arm]}" ] || continue
     # shellcheck disable=SC2086
     python -m benchmarks.tools.plot_trajectory --task "$task" --robot "$arm" \
       --gripper "${fig[$arm]}" --methods dp,dp_ap $fig_opts --policy "$work/$policy" \
@@ -292,8 +298,26 @@ case "$part" in
     tail -n 30 "$out/pour.log" "$out/pick.log" "$out/heatmap.log"
     exit "$status"
     ;;
+  last)
+    echo "== what the second run (git 2782b97) left: pour on the Franka, the heatmap $(date +%T)"
+    # the shipped policies where they exist; pour's default network is not shipped
+    [ -d "$work/pour_bc" ] || cp -r results/policies/pour/bc_cubic "$work/pour_bc"
+    [ -d "$work/pick_cubic" ] || cp -r results/policies/pick_place/diffusion_cubic "$work/pick_cubic"
+    status=0
+    bash "$self" heatmap "$work" "$out" > "$out/heatmap.log" 2>&1 &
+    heat=$!
+    if [ ! -d "$work/pour_default" ]; then
+      # shellcheck disable=SC2086
+      train pour_default --task pour --data "$POUR_DATA" --config default --steps "$STEPS" $COMMON
+    fi
+    POUR_POLICY=pour_default POUR_KUKA="" bash "$self" pour "$work" "$out" > "$out/pour.log" 2>&1 \
+      || status=1
+    wait "$heat" || status=1
+    tail -n 30 "$out/pour.log" "$out/heatmap.log"
+    exit "$status"
+    ;;
   *)
-    echo "unknown part $part: train, base, pour, push, all, rerun, pick, heatmap or rest" >&2
+    echo "unknown part $part: train, base, pour, push, all, rerun, pick, heatmap, rest or last" >&2
     exit 2
     ;;
 esac

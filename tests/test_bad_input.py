@@ -133,6 +133,7 @@ CASES = [
     ],
     _case("sweep", "coordinator alone", {"--coordinator": COORDINATOR}, "--num-processes"),
     _case("sweep", "process count alone", {"--num-processes": "2"}, "--coordinator"),
+    _case("sweep", "--option tilt_map=2", {"--task": "pour", "--option": "tilt_map=2"}, "tilt_map"),
     *[
         _case("sweep", f"--grid {g}", {"--grid": g}, e)
         for g, e in (

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import pytest
 
 import envs
+from dpadapt_jax.rollout import gripper_contexts
 from envs import props
 from envs.tasks import ALL_TASKS, config_fields, task_class
 from envs.tasks.pick_place import OBJECT_FACTS
@@ -68,5 +69,12 @@ def test_each_task_answers_for_its_objects_grasp_and_surfaces():
     assert push.grasp_width == pytest.approx(props.BLOCK_SIZE) and not push.adapts_rotation
     pour = envs.load("pour", gripper="G0")
     assert pour.grasp_width == POST_WIDTH and pour.adapts_rotation
+    # pour's tilt map is a config field: off, the adapting methods leave the tilt unmapped
+    flat = envs.load("pour", gripper="G2", tilt_map=False)
+    assert not flat.adapts_rotation
+    assert float(gripper_contexts(flat).rotation_on[0]) == 0.0
+    assert float(gripper_contexts(envs.load("pour", gripper="G2")).rotation_on[0]) == 1.0
+    with pytest.raises(ValueError, match="tilt_map 1: allowed true, false"):
+        envs.load("pour", gripper="G0", tilt_map=1)
     assert pour.surface_model().platform_center == pour.config.object_xy  # under the teapot
     assert pour.obs_layout.obs_dim == 25 and pick.obs_layout.obs_dim == 22

@@ -23,6 +23,8 @@
 #                                                     # pour_default trained beside the heatmap
 #                                                     # with the shipped diffusion_cubic, then
 #                                                     # pour with every method on the Franka
+#                                                     # beside the adapting methods on G2/G5
+#                                                     # without the tilt map (tilt_map=false)
 #   bash benchmarks/perf/tasks_gpu.sh rest WORK OUT   # what the first run (git d796e53) left, and
 #                                                     # the pick-and-place policies for the cubic
 #                                                     # default: pour_default and pick's two
@@ -310,10 +312,19 @@ case "$part" in
       # shellcheck disable=SC2086
       train pour_default --task pour --data "$POUR_DATA" --config default --steps "$STEPS" $COMMON
     fi
+    # beside it, the adapting methods without the tilt map (eq. 2) where it acts: G2 and G5
+    # (G0's TCP offset is the base's, so the map is the identity there)
+    # shellcheck disable=SC2086
+    python -m benchmarks.sweep --task pour --robot franka --grippers G2,G5 \
+      --methods dp_adapt,dp_ap,dp_ap_posthoc,dp_ap_all,dp_guided $(pour_opts pour_default) \
+      --option tilt_map=false --checkpoint "$work/pour_default" --episodes "$EPISODES" --quiet \
+      --out "$out/pour_franka_tilt_map_off.csv" > "$out/tilt_map_off.log" 2>&1 &
+    flat=$!
     POUR_POLICY=pour_default POUR_KUKA="" bash "$self" pour "$work" "$out" > "$out/pour.log" 2>&1 \
       || status=1
+    wait "$flat" || status=1
     wait "$heat" || status=1
-    tail -n 30 "$out/pour.log" "$out/heatmap.log"
+    tail -n 30 "$out/pour.log" "$out/heatmap.log" "$out/pour_franka_tilt_map_off.md"
     exit "$status"
     ;;
   *)

@@ -163,7 +163,7 @@ class Task:
     has_cup: ClassVar[bool] = False
     # What the task's config accepts as ``object``, the default first (empty: no choice).
     objects: ClassVar[tuple[str, ...]] = ()
-    # Whether the task tilts the tool, so that adapting methods map the tilt (eq. 2: pour).
+    # Whether the adapting methods map the tool's tilt (eq. 2): pour's config decides (tilt_map).
     adapts_rotation: ClassVar[bool] = False
     # What the config's ``start_pose`` accepts (push adds its grasped start).
     start_poses: ClassVar[tuple[str, ...]] = START_POSES

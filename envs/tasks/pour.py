@@ -74,6 +74,12 @@ class PourConfig:
         capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
       servo: how the joint servos reach each control tick's targets: "hold" or "cubic"
         (`envs.controller.SERVOS`).
+      tilt_map: whether the adapting methods map the tool's tilt between grippers by the
+        paper's eq. 2 (`dpadapt_jax.adaptation.observe_angle` / `adapt_angle`; where the
+        TCP offsets differ). Off, they adapt the flange height and the opening alone, and
+        the new gripper tilts as the base one did. Eq. 2 keeps the TCP's lateral swing,
+        so on a longer tool it turns less: the pot, held rigidly, with it
+        (`results/README.md`, the tilt map at work).
     """
 
     platform_h: float = 0.09
@@ -89,11 +95,14 @@ class PourConfig:
     start_pose: str = "tcp"
     pad_contact: str = "box"
     servo: str = "hold"
+    tilt_map: bool = True
 
     def __post_init__(self):
         as_tuple(self, "object_xy", "cup_xy")
         SceneOptions(**self.scene_options())
         check_servo(self.servo)
+        if not isinstance(self.tilt_map, bool):
+            raise ValueError(f"tilt_map {self.tilt_map!r}: allowed true, false")
         check_range("position_noise", self.position_noise, 0.0, 0.02)
         check_range("yaw_noise", self.yaw_noise, 0.0, math.radians(30.0))
         check_range("object_yaw", self.object_yaw, -math.pi, math.pi)
@@ -127,7 +136,12 @@ class Pour(Task):
     # contacts_pour_kuka_cpu.json), more than pick-and-place's 14 and 43.
     warp_sizes_default = physics.WarpSizes(contacts=24, rows=74)
     objects = ("teapot",)
-    adapts_rotation = True
+
+    @property
+    def adapts_rotation(self) -> bool:
+        """The config's ``tilt_map``: pour tilts the tool, so by default its adapting methods
+        map the tilt (eq. 2)."""
+        return self.config.tilt_map
 
     @property
     def grasp_width(self) -> float:

@@ -62,6 +62,12 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--batch-size", type=int, help="override the preset's batch size")
     parser.add_argument("--learning-rate", type=float, help="override the preset's peak lr")
     parser.add_argument("--checkpoint-every", type=int, help="override the checkpoint interval")
+    parser.add_argument(
+        "--tilt-noise-deg",
+        type=float,
+        help="std (deg, 0-5) of random noise on the observed tool tilt, one draw per sample "
+        "(default 0: off; TrainConfig.tilt_noise_deg)",
+    )
     parser.add_argument("--devices", type=int, default=1, help="split each batch over N devices")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("--observation", default="state", help="state or pointcloud")
@@ -154,6 +160,9 @@ def _configs(args: argparse.Namespace, obs_dim: int, action_dim: int, vision=Non
             flag = "--" + field.replace("_", "-")
             check_range(flag, value, low, high, integer=integer, low_open=not integer)
             overrides[field] = value
+    if args.tilt_noise_deg is not None:
+        check_range("--tilt-noise-deg", args.tilt_noise_deg, 0.0, 5.0)
+        overrides["tilt_noise_deg"] = args.tilt_noise_deg
     if args.steps is not None:
         check_range("--steps", args.steps, 1, MAX_STEPS, integer=True)
         warmup = cfg.train_config(args.config).warmup_steps

@@ -145,9 +145,9 @@ def check_policy_config(meta: dict[str, Any], policy_config: PolicyConfig) -> No
 
 def check_train_config(meta: dict[str, Any], train_config: TrainConfig) -> None:
     """ValueError naming each field (bookkeeping ones aside) where ``train_config`` differs."""
-    diffs = config_mismatches(
-        meta["train_config"], train_config.to_dict(), ignore=TrainConfig.BOOKKEEPING_FIELDS
-    )
+    # A field added after the checkpoint was written held its default for that run.
+    stored = {**TrainConfig().to_dict(), **meta["train_config"]}
+    diffs = config_mismatches(stored, train_config.to_dict(), ignore=TrainConfig.BOOKKEEPING_FIELDS)
     if diffs:
         raise ValueError("checkpoint does not match the train config: " + "; ".join(diffs))
 

@@ -212,6 +212,12 @@ class TrainConfig(_ConfigMixin):
     checkpoint_every: int = 5_000
     log_every: int = 100
     max_to_keep: int = 2
+    # Observation noise: the standard deviation (deg) of a random offset added to the observed
+    # tool tilt, the z row of the tool rotation (R[2, 0] and R[2, 1] of its 6-D entries; to
+    # first order a random tilt of that size), one draw per sample for its whole observation
+    # window. 0 (the default) is off. It keeps a policy from reading sub-degree tilts, which
+    # differ between arms and servos, as a cue (`results/README.md`).
+    tilt_noise_deg: float = 0.0
 
     # Fields that do not change the trained weights: a run may resume with other values.
     BOOKKEEPING_FIELDS = ("checkpoint_every", "log_every", "max_to_keep")
@@ -238,6 +244,7 @@ class TrainConfig(_ConfigMixin):
         check_range("checkpoint_every", self.checkpoint_every, 1, None, integer=True)
         check_range("log_every", self.log_every, 1, None, integer=True)
         check_range("max_to_keep", self.max_to_keep, 1, None, integer=True)
+        check_range("tilt_noise_deg", self.tilt_noise_deg, 0.0, 5.0)
 
 
 _POLICY_PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType(

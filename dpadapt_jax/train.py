@@ -43,6 +43,7 @@ from dpadapt_jax.policy import (
     observation_condition,
 )
 from envs.checks import check_range
+from envs.tasks.layout import ObsLayout
 
 LOG_FILE = "log.jsonl"
 
@@ -68,6 +69,9 @@ class TrainData:
     windows: jax.Array
     clouds: jax.Array | None = None
     cloud_ok: jax.Array | None = None
+    # [Do]: the standard deviation of the observation noise per entry, in normalized units
+    # (`TrainConfig.tilt_noise_deg` on the tilt entries, 0 elsewhere); None: no noise.
+    obs_noise: jax.Array | None = None
 
 
 def learning_rate_schedule(config: TrainConfig) -> optax.Schedule:
@@ -120,15 +124,35 @@ def _step_zero(train_config: TrainConfig, params: Any) -> TrainState:
     )
 
 
+def tilt_noise_scale(
+    normalizer: nz.PolicyNormalizer, rot6_start: int, tilt_noise_deg: float
+) -> np.ndarray | None:
+    """[Do] standard deviations, in normalized units, of `TrainConfig.tilt_noise_deg` on the
+    tool rotation's tilt entries (R[2, 0] and R[2, 1]: indices ``rot6_start`` + 2 and + 5), 0
+    elsewhere; None when the noise is off. A dimension the normalizer holds constant gets none
+    (it normalizes to 0 whatever it is)."""
+    if tilt_noise_deg == 0.0:
+        return None
+    low, high = np.asarray(normalizer.obs.low), np.asarray(normalizer.obs.high)
+    scale = np.zeros(low.shape, np.float32)
+    sigma = np.sin(np.radians(tilt_noise_deg))
+    for i in (rot6_start + 2, rot6_start + 5):
+        span = float(high[i] - low[i])
+        scale[i] = 2.0 * sigma / span if span > 0 else 0.0
+    return scale
+
+
 def make_train_data(
     policy_config: PolicyConfig,
     dataset: Dataset,
     normalizer: nz.PolicyNormalizer,
     clouds: Any = None,
     cloud_ok: Any = None,
+    obs_noise: np.ndarray | None = None,
 ) -> TrainData:
     """Normalize the whole dataset once and precompute the windows (numpy), as device arrays
-    (with a point-cloud policy's ``clouds`` and ``cloud_ok`` of every step)."""
+    (with a point-cloud policy's ``clouds`` and ``cloud_ok`` of every step, and the
+    observation noise's scale, `tilt_noise_scale`)."""
     if (policy_config.vision is not None) != (clouds is not None):
         raise ValueError("clouds go with a point-cloud policy (policy_config.vision), only")
     windows = window_indices(
@@ -143,6 +167,7 @@ def make_train_data(
         windows=jnp.asarray(windows),
         clouds=None if clouds is None else jnp.asarray(clouds, jnp.float32),
         cloud_ok=None if cloud_ok is None else jnp.asarray(cloud_ok, bool),
+        obs_noise=None if obs_noise is None else jnp.asarray(obs_noise, jnp.float32),
     )
 
 
@@ -199,6 +224,10 @@ def train_step(
     key = jax.random.fold_in(_keys(train_config)[1], state.step)
     key_batch, key_loss = jax.random.split(key)
     inputs, action = sample_batch(policy_config, data, key_batch, train_config.batch_size)
+    if data.obs_noise is not None:  # one draw per sample, the same over its window
+        obs = inputs[0]
+        draw = jax.random.normal(jax.random.fold_in(key, 2), (obs.shape[0], 1, obs.shape[2]))
+        inputs = (obs + data.obs_noise * draw, *inputs[1:])
     if mesh is not None:
         split = NamedSharding(mesh, PartitionSpec(sharding.AXIS))
         inputs, action = jax.lax.with_sharding_constraint((inputs, action), split)
@@ -397,7 +426,9 @@ def train(
         clouds, cloud_ok = render_dataset(
             policy_config, dataset, train_config.seed, progress, state.params.get("grasp")
         )
-    data = make_train_data(policy_config, dataset, normalizer, clouds, cloud_ok)
+    rot6 = dataset.meta.get("obs_layout", {}).get("flange_rot6", [ObsLayout().flange_rot6])[0]
+    noise = tilt_noise_scale(normalizer, int(rot6), train_config.tilt_noise_deg)
+    data = make_train_data(policy_config, dataset, normalizer, clouds, cloud_ok, noise)
     data = jax.device_put(data, placement)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / LOG_FILE

@@ -195,6 +195,7 @@ CASES = [
     *_numbers("train", "--seed", INT_BAD, zero=False),
     *_numbers("train", "--batch-size", INT_BAD),
     *_numbers("train", "--learning-rate", FLOAT_BAD),
+    *_numbers("train", "--tilt-noise-deg", ("-1", "nan", "inf", "6"), zero=False),
     *_numbers("train", "--checkpoint-every", INT_BAD),
     *_numbers("train", "--devices", INT_BAD),
     *_numbers("train", "--points", INT_BAD, extra={"--observation": "pointcloud"}),

@@ -189,3 +189,46 @@ def test_resume_from_mid_checkpoint_equals_uninterrupted_run(diffusion_run, data
         return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in log]
 
     assert timeless(read_log(out)) == timeless(read_log(full_out))  # no duplicate, no torn line
+
+
+def test_tilt_noise_scale_touches_only_the_tilt_entries():
+    from dpadapt_jax.train import tilt_noise_scale
+
+    low = -np.ones(22, np.float32)
+    high = np.ones(22, np.float32)
+    low[8] = high[8] = 0.5  # a constant dimension normalizes to 0 whatever it is: no noise
+    norm = nz.PolicyNormalizer(obs=nz.Normalizer(low, high), action=nz.Normalizer(low, high))
+    assert tilt_noise_scale(norm, 3, 0.0) is None
+    scale = tilt_noise_scale(norm, 3, 1.0)
+    assert np.flatnonzero(scale).tolist() == [5]  # R[2, 0]; R[2, 1] (index 8) is constant here
+    assert scale[5] == pytest.approx(2.0 * np.sin(np.radians(1.0)) / 2.0)
+
+
+def test_tilt_noise_off_is_the_step_without_it_and_on_changes_it(dataset_dir):
+    """A zero noise scale gives the bits of no noise (the key streams are the same); a
+    nonzero one changes the update. A checkpoint written before the field existed resumes."""
+    from dpadapt_jax.data import load_dataset
+    from dpadapt_jax.train import make_train_data, make_train_state, train_step
+
+    dataset = load_dataset(dataset_dir)
+    norm = nz.fit_policy(dataset.obs, dataset.action)
+    plain = make_train_data(DIFFUSION, dataset, norm)
+    zero = np.zeros(dataset.obs_dim, np.float32)
+    loud = zero.copy()
+    loud[0] = 0.5
+    state = make_train_state(DIFFUSION, TRAIN)
+    _, loss_plain = train_step(DIFFUSION, TRAIN, state, plain)
+    state = make_train_state(DIFFUSION, TRAIN)
+    _, loss_zero = train_step(
+        DIFFUSION, TRAIN, state, make_train_data(DIFFUSION, dataset, norm, obs_noise=zero)
+    )
+    state = make_train_state(DIFFUSION, TRAIN)
+    _, loss_loud = train_step(
+        DIFFUSION, TRAIN, state, make_train_data(DIFFUSION, dataset, norm, obs_noise=loud)
+    )
+    assert float(loss_zero) == float(loss_plain)
+    assert float(loss_loud) != float(loss_plain)
+    meta = {"train_config": {k: v for k, v in TRAIN.to_dict().items() if k != "tilt_noise_deg"}}
+    checkpoint.check_train_config(meta, TRAIN)  # absent: it held the default, 0
+    with pytest.raises(ValueError, match="tilt_noise_deg"):
+        checkpoint.check_train_config(meta, TRAIN.replace(tilt_noise_deg=1.0))

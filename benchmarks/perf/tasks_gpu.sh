@@ -19,6 +19,10 @@
 #                                                     # case 1 and case 3 with them, compared
 #                                                     # with the shipped sweeps
 #   bash benchmarks/perf/tasks_gpu.sh heatmap WORK OUT  # the gripper heatmap with `pick`'s policy
+#   bash benchmarks/perf/tasks_gpu.sh noise WORK OUT  # pick-and-place (cubic demonstrations) and
+#                                                     # push from above trained with tilt noise
+#                                                     # (TILT_NOISE deg, 0.5), then case 1,
+#                                                     # case 3 and push from above on both arms
 #   bash benchmarks/perf/tasks_gpu.sh last WORK OUT   # what the second run (git 2782b97) left:
 #                                                     # pour_default trained beside the heatmap
 #                                                     # with the shipped diffusion_cubic, then
@@ -48,7 +52,7 @@
 # steps, 18000), PUSH_STEPS (8000), BC_STEPS (20000), BATCH (2048), EPISODES (100 per cell),
 # POUR_DATA (results/datasets/pour_g0_cubic), RETURN_DATA (results/datasets/pour_g0_return),
 # PUSH_DATA (results/datasets/push_g0_above), PICK_DATA (results/datasets/pick_place_g0_cubic),
-# PICK_STEPS (18000), HEATMAP_GRID (the shipped heatmap's),
+# PICK_STEPS (18000), TILT_NOISE (0.5), HEATMAP_GRID (the shipped heatmap's),
 # METHODS (all nine rows), POUR_FRANKA (G0,G2,G5), POUR_KUKA (G5,G6), PUSH_FRANKA
 # (G0,G1,G2,G5), PUSH_KUKA (G5,G6).
 set -euo pipefail
@@ -68,6 +72,7 @@ PUSH_FIG_OPTS="--option servo=cubic --option start_pose=tcp --max-steps 56"
 ALL=${METHODS:-dp,dp_adapt,dp_proj,dp_ap,dp_ap_posthoc,dp_ap_all,dp_guided,bc,oracle}
 POUR_FRANKA=${POUR_FRANKA-G0,G2,G5} POUR_KUKA=${POUR_KUKA-G5,G6}  # empty: skip that arm
 PICK_DATA=${PICK_DATA:-results/datasets/pick_place_g0_cubic} PICK_STEPS=${PICK_STEPS:-18000}
+TILT_NOISE=${TILT_NOISE:-0.5}
 HEATMAP_GRID=${HEATMAP_GRID:-}
 PUSH_FRANKA=${PUSH_FRANKA:-G0,G1,G2,G5} PUSH_KUKA=${PUSH_KUKA:-G5,G6}
 mkdir -p "$work" "$out"
@@ -300,6 +305,56 @@ case "$part" in
     tail -n 30 "$out/pour.log" "$out/pick.log" "$out/heatmap.log"
     exit "$status"
     ;;
+  noise)
+    # Does tilt noise in training (TrainConfig.tilt_noise_deg) stop the policies from keying
+    # on sub-degree tool tilts? Pick-and-place on the cubic demonstrations and push from
+    # above, each trained as shipped plus the noise, then case 1, case 3 and push from above
+    # on both arms with the cubic servos, each compared with its run without the noise.
+    echo "== tilt noise of $TILT_NOISE deg in training $(date +%T)"
+    # shellcheck disable=SC2086
+    {
+      [ -d "$work/pick_noise" ] || train pick_noise --task pick_place --data "$PICK_DATA" \
+        --config small --steps "$PICK_STEPS" --tilt-noise-deg "$TILT_NOISE" $COMMON &
+      [ -d "$work/push_noise" ] || train push_noise --task push --data "$PUSH_DATA" \
+        --config small --steps "$PUSH_STEPS" --tilt-noise-deg "$TILT_NOISE" $COMMON &
+      wait
+    }
+    for name in pick_noise push_noise; do
+      [ -d "$work/$name" ] || { echo "== $name did not train; its log ends:"; tail -n 5 "$out/train_$name.log"; exit 1; }
+    done
+    tar -czf "$out/noise_policies.tar.gz" -C "$work" \
+      --transform 's,^pick_noise,pick_place/diffusion_cubic_tilt_noise,;s,^push_noise,push/above_tilt_noise,' \
+      pick_noise push_noise
+    status=0
+    {
+      cubic_sweeps tilt_noise \
+        "--checkpoint $work/pick_noise --bc-checkpoint results/policies/pick_place/bc_cubic" \
+        case1 case3
+      for name in case1 case3; do  # against the same policy without the noise
+        python -m benchmarks.tools.compare_sweeps "results/sweeps/${name}_retrained_cubic.csv" \
+          "$out/${name}_tilt_noise.csv" --out "$out/${name}_tilt_noise_vs_retrained_cubic.md"
+      done
+    } > "$out/pick_noise.log" 2>&1 &
+    picks=$!
+    # shellcheck disable=SC2086
+    for arm in franka kuka; do
+      if [ "$arm" = franka ]; then grippers=$PUSH_FRANKA; else grippers=$PUSH_KUKA; fi
+      python -m benchmarks.sweep --task push --robot "$arm" --grippers "$grippers" \
+        --methods dp,dp_adapt,dp_proj,dp_ap,oracle $PUSH_OPTS --checkpoint "$work/push_noise" \
+        --episodes "$EPISODES" --quiet --out "$out/push_above_${arm}_tilt_noise.csv" \
+        > "$out/push_noise_$arm.log" 2>&1 || status=1
+    done
+    wait "$picks" || status=1
+    for arm in franka kuka; do  # against the shipped push from above (no noise)
+      [ -f "$out/push_above_${arm}_tilt_noise.csv" ] || continue
+      python -m benchmarks.tools.compare_sweeps "results/sweeps/push_above_$arm.csv" \
+        "$out/push_above_${arm}_tilt_noise.csv" \
+        --out "$out/push_above_${arm}_tilt_noise_vs_shipped.md" || status=1
+    done
+    tail -n 40 "$out/pick_noise.log"
+    tail -n 14 "$out"/push_above_*_tilt_noise.md
+    exit "$status"
+    ;;
   last)
     echo "== what the second run (git 2782b97) left: pour on the Franka, the heatmap $(date +%T)"
     # the shipped policies where they exist; pour's default network is not shipped
@@ -328,7 +383,7 @@ case "$part" in
     exit "$status"
     ;;
   *)
-    echo "unknown part $part: train, base, pour, push, all, rerun, pick, heatmap, rest or last" >&2
+    echo "unknown part $part: train, base, pour, push, all, rerun, pick, heatmap, rest, last or noise" >&2
     exit 2
     ;;
 esac

@@ -93,7 +93,7 @@ pour_opts() {  # the task options of pour policy $1's demonstrations
 }
 
 # The default network (48 MB exported) is measured and used but not shipped: the repository
-# travels to the device in one call of 64 MiB, and it holds 47 MB already.
+# travels to the device in one call of 64 MiB, and it holds 61 MB already.
 SHIPPED_POURS="pour_small pour_return"
 COMMON="--batch-size $BATCH --learning-rate 1e-3 --checkpoint-every 1000"
 # The pour policy that `pour` runs: POUR_POLICY, else the best on Franka G0 (dp successes in

@@ -88,6 +88,13 @@ train() {  # name, then benchmarks.train's arguments
   echo "== trained $name $(date +%T)"
 }
 
+# pour's default network into WORK/pour_default unless it is there (it is not shipped)
+train_pour_default() {
+  [ -d "$work/pour_default" ] && return 0
+  # shellcheck disable=SC2086
+  train pour_default --task pour --data "$POUR_DATA" --config default --steps "$STEPS" $COMMON
+}
+
 pour_opts() {  # the task options of pour policy $1's demonstrations
   if [ "$1" = pour_return ]; then echo "$POUR_OPTS --option return_height=0.09"; else echo "$POUR_OPTS"; fi
 }
@@ -147,8 +154,10 @@ every_method() {
 
 # benchmarks.reproduce's experiments NAMES with the cubic servos and the sweep options EXTRA,
 # side by side on the card, each into OUT/<name>_SUFFIX.csv (HEATMAP_GRID shrinks the
-# heatmap's grid), then each compared with its shipped sweep by compare_sweeps; returns 1 if
-# any of them failed. Arguments: SUFFIX EXTRA NAMES...
+# heatmap's grid), then each compared by compare_sweeps with its shipped sweep
+# results/sweeps/<name>BASELINE.csv (BASELINE empty: the experiment's own) into
+# OUT/<name>_SUFFIX_vs<BASELINE or _shipped>.md; returns 1 if any of them failed.
+# Arguments: SUFFIX EXTRA NAMES...
 cubic_sweeps() {
   local suffix=$1 extra=$2 name args status=0
   local pids=()
@@ -164,15 +173,16 @@ cubic_sweeps() {
     pids+=($!)
   done
   for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+  local base=${BASELINE:-} against=${BASELINE:-_shipped}
   for name in "$@"; do  # which cells moved
     [ -f "$out/${name}_$suffix.csv" ] || continue
-    python -m benchmarks.tools.compare_sweeps "results/sweeps/$name.csv" \
-      "$out/${name}_$suffix.csv" --out "$out/${name}_${suffix}_vs_shipped.md" || status=1
+    python -m benchmarks.tools.compare_sweeps "results/sweeps/$name$base.csv" \
+      "$out/${name}_$suffix.csv" --out "$out/${name}_${suffix}_vs$against.md" || status=1
   done
   for name in "$@"; do
     [ -f "$out/${name}_$suffix.md" ] && tail -n 14 "$out/${name}_$suffix.md"
   done
-  grep -h "cells in both" "$out"/*_"${suffix}"_vs_shipped.md || true
+  grep -h "cells in both" "$out"/*_"${suffix}"_vs"$against".md || true
   return "$status"
 }
 
@@ -277,10 +287,7 @@ case "$part" in
     status=0
     bash "$self" pick_train "$work" "$out" > "$out/pick_train.log" 2>&1 &
     pick=$!
-    if [ ! -d "$work/pour_default" ]; then
-      # shellcheck disable=SC2086
-      train pour_default --task pour --data "$POUR_DATA" --config default --steps "$STEPS" $COMMON
-    fi
+    train_pour_default
     wait "$pick" || status=1
     bash "$self" pick "$work" "$out" > "$out/pick.log" 2>&1 &
     pick=$!
@@ -326,15 +333,10 @@ case "$part" in
       --transform 's,^pick_noise,pick_place/diffusion_cubic_tilt_noise,;s,^push_noise,push/above_tilt_noise,' \
       pick_noise push_noise
     status=0
-    {
-      cubic_sweeps tilt_noise \
-        "--checkpoint $work/pick_noise --bc-checkpoint results/policies/pick_place/bc_cubic" \
-        case1 case3
-      for name in case1 case3; do  # against the same policy without the noise
-        python -m benchmarks.tools.compare_sweeps "results/sweeps/${name}_retrained_cubic.csv" \
-          "$out/${name}_tilt_noise.csv" --out "$out/${name}_tilt_noise_vs_retrained_cubic.md"
-      done
-    } > "$out/pick_noise.log" 2>&1 &
+    # against the same policy without the noise
+    BASELINE=_retrained_cubic cubic_sweeps tilt_noise \
+      "--checkpoint $work/pick_noise --bc-checkpoint results/policies/pick_place/bc_cubic" \
+      case1 case3 > "$out/pick_noise.log" 2>&1 &
     picks=$!
     # shellcheck disable=SC2086
     for arm in franka kuka; do
@@ -363,10 +365,7 @@ case "$part" in
     status=0
     bash "$self" heatmap "$work" "$out" > "$out/heatmap.log" 2>&1 &
     heat=$!
-    if [ ! -d "$work/pour_default" ]; then
-      # shellcheck disable=SC2086
-      train pour_default --task pour --data "$POUR_DATA" --config default --steps "$STEPS" $COMMON
-    fi
+    train_pour_default
     # beside it, the adapting methods without the tilt map (eq. 2) where it acts: G2 and G5
     # (G0's TCP offset is the base's, so the map is the identity there)
     # shellcheck disable=SC2086

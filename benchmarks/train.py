@@ -3,7 +3,8 @@
     python -m benchmarks.train --task pick_place --data DATA_DIR --out RUN_DIR \
         [--config tiny|small|default] [--policy diffusion|bc] [--steps N] [--seed S] \
         [--export POLICY_DIR] [--observation state|pointcloud] [--camera scene|hand] \
-        [--camera-size WxH] [--points N] [--sampler fps|random] [--grasp-map GGCNN_DIR]
+        [--camera-size WxH] [--points N] [--sampler fps|random] [--grasp-map GGCNN_DIR] \
+        [--mask-arm]
 
 Everything (arguments, dataset, configs, an existing run in --out, where --out and --export
 can be written) is checked before anything is compiled or written; a problem prints one line
@@ -21,7 +22,8 @@ the workspace in the dataset's first step, or more points than pixels, is refuse
 Such a policy is what ``python -m benchmarks.sweep --dp3-checkpoint`` reads. With
 ``--grasp-map DIR`` (a GG-CNN that ``benchmarks.train_ggcnn`` trained) each point also carries
 the hand-eye grasp map G*prob (`dpadapt_jax.ggcnn`); the GG-CNN's weights become part of the
-policy and stay frozen: what ``--ours-checkpoint`` reads.
+policy and stay frozen: what ``--ours-checkpoint`` reads. ``--mask-arm`` takes the arm's
+links out of the clouds (``VisionConfig.mask_arm``): the policy sees the scene and the gripper.
 """
 
 from __future__ import annotations
@@ -80,6 +82,11 @@ def _parser() -> argparse.ArgumentParser:
         help="pointcloud: a GG-CNN directory (benchmarks.train_ggcnn --out): the points get "
         "the grasp map G*prob as a fourth channel",
     )
+    parser.add_argument(
+        "--mask-arm",
+        action="store_true",
+        help="pointcloud: leave the arm's links out of the clouds (the scene and the gripper stay)",
+    )
     return parser
 
 
@@ -111,6 +118,8 @@ def _vision(args: argparse.Namespace, dataset):
     if args.observation == "state":
         if args.grasp_map is not None:
             raise ValueError("--grasp-map goes with --observation pointcloud")
+        if args.mask_arm:
+            raise ValueError("--mask-arm goes with --observation pointcloud")
         return None
     from dpadapt_jax import pointcloud as pc
     from dpadapt_jax import vision as vz
@@ -141,7 +150,7 @@ def _vision(args: argparse.Namespace, dataset):
 
         grasp_map, weights, _ = ggcnn.load(args.grasp_map)
         args.grasp_weights = weights
-    return vz.VisionConfig(camera=camera, cloud=cloud, grasp_map=grasp_map)
+    return vz.VisionConfig(camera=camera, cloud=cloud, grasp_map=grasp_map, mask_arm=args.mask_arm)
 
 
 def _configs(args: argparse.Namespace, obs_dim: int, action_dim: int, vision=None):

@@ -37,8 +37,16 @@ from mujoco import mjx
 from dpadapt_jax import pointcloud as pc
 from dpadapt_jax.files import json_lists, tuple_fields
 from dpadapt_jax.ggcnn import GraspMapConfig, hand_view_map, point_mask
-from envs.cameras import SCENE_CAMERA, CameraSpec, camera_pose, depth_to_points, render_depth
+from envs.cameras import (
+    SCENE_CAMERA,
+    CameraSpec,
+    camera_pose,
+    depth_to_points,
+    geoms_of_bodies,
+    render_depth_and_geom,
+)
 from envs.checks import check_range
+from envs.robots import ARM_BODIES
 
 # Flange position (3) + tool rotation 6-D (6) + jaw opening (1): the observation's robot part.
 ROBOT_STATE_SIZE = 10
@@ -73,6 +81,10 @@ class VisionConfig:
         one, every point gets a fourth channel: 1 where it projects into the step's G*prob
         disc, else 0 (the paper's O* = G*prob x scene x adapted state; its GG-CNN weights are
         the policy's ``params["grasp"]``, frozen in training).
+      mask_arm: take the arm's own links (`envs.robots.ARM_BODIES`) out of the cloud: a
+        pixel whose ray first hits one of them counts as no return, as a robot mask from the
+        arm's known kinematics would make it. What stays is the scene, the gripper and what
+        the links do not hide. Off by default: the camera sees everything, as in DP3.
     """
 
     camera: CameraSpec = SCENE_CAMERA
@@ -82,8 +94,11 @@ class VisionConfig:
     state_mlp_dims: tuple[int, ...] = (64, 64)
     state_size: int = ROBOT_STATE_SIZE
     grasp_map: GraspMapConfig | None = None
+    mask_arm: bool = False
 
     def __post_init__(self):
+        if not isinstance(self.mask_arm, bool):
+            raise ValueError(f"mask_arm={self.mask_arm!r} is out of range: allowed true or false")
         if not isinstance(self.camera, CameraSpec):
             raise ValueError(f"camera={self.camera!r} is out of range: allowed a CameraSpec")
         if self.grasp_map is not None and not isinstance(self.grasp_map, GraspMapConfig):
@@ -128,11 +143,14 @@ class VisionConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready (tuples become lists; no ``grasp_map`` key when there is none, so the
-        configs of policies without one read as they always did)."""
+        """JSON-ready (tuples become lists; no ``grasp_map`` key when there is none and no
+        ``mask_arm`` key when it is off, so the configs of policies without them read as they
+        always did)."""
         out = json_lists(dataclasses.asdict(self))
         if self.grasp_map is None:
             del out["grasp_map"]
+        if not self.mask_arm:
+            del out["mask_arm"]
         return out
 
     @classmethod
@@ -196,8 +214,10 @@ def render_frame(
     gives G*prob, and each point's fourth channel says whether it projects into the disc.
     """
     pos, xmat = camera_pose(vision.camera, m, d)
-    depth = render_depth(vision.camera, m, d)
+    depth, geom = render_depth_and_geom(vision.camera, m, d)
     points, valid = depth_to_points(vision.camera, depth, pos, xmat)
+    if vision.mask_arm:
+        valid = valid & ~jnp.isin(geom.reshape(-1), geoms_of_bodies(m, ARM_BODIES))
     cloud, ok = pc.process(vision.cloud, points, valid, key)
     if vision.grasp_map is None:
         return cloud, ok

@@ -337,6 +337,21 @@ def render_depth_and_geom(spec: CameraSpec, m: mjx.Model, d: mjx.Data):
     return depth.reshape(shape), geom.reshape(shape)
 
 
+def geoms_of_bodies(m, bodies: Sequence[str]) -> np.ndarray:
+    """Static ids of the geoms on the bodies named ``bodies`` (of an `mjx.Model` or a
+    `mujoco.MjModel`; a name that is not a body is a ValueError). Compare them with the geom
+    ids of `render_depth_and_geom` to tell which pixels see those bodies."""
+    names = bytes(m.names)
+    body_names = [
+        names[a : names.index(b"\0", a)].decode() for a in np.asarray(m.name_bodyadr).tolist()
+    ]
+    missing = sorted(set(bodies) - set(body_names))
+    if missing:
+        raise ValueError(f"bodies {missing} are not in the model; it has {body_names}")
+    wanted = np.isin(np.asarray(body_names), list(bodies))
+    return np.nonzero(wanted[np.asarray(m.geom_bodyid)])[0].astype(np.int32)
+
+
 def render_depth(spec: CameraSpec, m: mjx.Model, d: mjx.Data) -> jax.Array:
     """Z-depth image [H, W] (metres): ``far`` where nothing is hit. See
     `render_depth_and_geom`."""

@@ -15,6 +15,9 @@ import math
 import numpy as np
 
 PI = math.pi
+# The arm's own bodies (``arm_mjcf``), link1 to link7: what a robot mask takes out of a camera
+# image. The flange's tool (gripper) and the fingers are not among them.
+ARM_BODIES = tuple(f"link{i}" for i in range(1, 8))
 
 
 @dataclasses.dataclass(frozen=True)

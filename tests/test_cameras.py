@@ -20,7 +20,7 @@ from envs import cameras
 from envs.batching import batch_models, initial_data
 from envs.cameras import HAND_CAMERA, SCENE_CAMERA, CameraSpec
 from envs.grippers import GRIPPERS
-from envs.robots import get_robot
+from envs.robots import ARM_BODIES, get_robot
 from envs.scene import make_model, scene_ids
 
 RENDER = jax.jit(cameras.render_depth_and_geom, static_argnums=0)
@@ -215,6 +215,19 @@ def test_default_cameras_see_the_gripper_and_the_object(robot):
                     if sees:
                         assert body.reshape(-1)[k] not in moving, (task, k)
     print(f"\n{robot} (gripper, fingers, object) pixels: {counts}")
+
+
+@pytest.mark.parametrize("robot", ["franka", "kuka"])
+def test_geoms_of_bodies_are_c_mujocos(robot):
+    m = make_model(robot, "G5", "pick_place")
+    for bodies in (ARM_BODIES, ("tool", "finger_left"), ("world",)):
+        ids = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in bodies}
+        expected = [g for g in range(m.ngeom) if m.geom_bodyid[g] in ids]
+        assert cameras.geoms_of_bodies(m, bodies).tolist() == expected
+        assert cameras.geoms_of_bodies(mjx.put_model(m), bodies).tolist() == expected
+    assert len(cameras.geoms_of_bodies(m, ARM_BODIES)) == 7  # one segment a link
+    with pytest.raises(ValueError, match=r"bodies \['link9'\] are not in the model"):
+        cameras.geoms_of_bodies(m, ("link1", "link9"))
 
 
 def test_default_cameras_see_every_gripper_of_the_catalogue():

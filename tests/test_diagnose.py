@@ -105,6 +105,19 @@ def test_short_real_run_writes_rows_and_consistent_traces(tiny_push_policy, tmp_
     assert "wrote" in capsys.readouterr().out
 
 
+def test_point_cloud_rows_take_their_policy_and_mask_arm_only_changes_the_clouds():
+    """A point-cloud row reads the shipped point-cloud policy by default, and ``--mask-arm``
+    hands the rollout that policy with the arm's links out of its clouds, nothing else."""
+    args = diagnose._parser().parse_args(["--method", "dp3_ap", "--gripper", "G5"])
+    plain = diagnose.validate(args)
+    assert plain["policy"].as_posix() == "results/policies/pick_place/dp3"
+    assert plain["loaded"][0].vision.mask_arm is False
+    args.mask_arm = True
+    masked = diagnose.validate(args)["loaded"][0]
+    assert masked.vision.mask_arm is True
+    assert masked.replace(vision=masked.vision.replace(mask_arm=False)) == plain["loaded"][0]
+
+
 @pytest.mark.parametrize(
     "case",
     [
@@ -122,6 +135,9 @@ def test_short_real_run_writes_rows_and_consistent_traces(tiny_push_policy, tmp_
         (["--option", "object=banana"], "--object"),
         (["--option", "max_steps=9"], "give it as --max-steps"),
         (["--option", "nope=1"], "nope"),
+        (["--mask-arm"], "--mask-arm goes with a point-cloud method"),
+        (["--method", "dp3_ap", "--policy", "results/policies/pick_place/diffusion"], "state"),
+        (["--method", "ours", "--policy", "results/policies/pick_place/dp3"], "G*prob"),
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, tmp_path, capsys):

@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 import pytest
 from conftest import F32_ROUNDOFF
+from mujoco import mjx
 
 import envs
 from benchmarks.collect import main as collect_main
@@ -114,10 +115,49 @@ def test_vision_config_round_trips_and_checks():
     assert PolicyConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
     assert config.obs_cond_dim == 2 * (16 + 16)
     assert "vision" not in PolicyConfig(obs_dim=22, action_dim=7).to_dict()  # as before
+    assert "mask_arm" not in TINY_VISION.to_dict()  # as before, when off
+    masked = TINY_VISION.replace(mask_arm=True)
+    assert vision.VisionConfig.from_dict(json.loads(json.dumps(masked.to_dict()))) == masked
+    with pytest.raises(ValueError, match="mask_arm='yes' is out of range"):
+        TINY_VISION.replace(mask_arm="yes")
     with pytest.raises(ValueError, match=r"cloud.n_points=121 is out of range.*12 x 10 pixels"):
         TINY_VISION.replace(cloud=TINY_VISION.cloud.__class__(n_points=121))
     with pytest.raises(ValueError, match="vision.state_size=30 is out of range"):
         PolicyConfig(obs_dim=22, action_dim=7, vision=TINY_VISION.replace(state_size=30))
+
+
+def test_mask_arm_leaves_out_exactly_the_arms_pixels(push_data):
+    """With ``mask_arm`` the cloud keeps every pixel in the crop box but those whose ray hits
+    the arm's links; the gripper stays. Checked against the per-pixel hit geoms (the
+    diagnosis's `scene_pixels`) with a cloud of as many points as pixels, over the
+    dataset's steps, some of which see the links."""
+    from benchmarks.tools.diagnose import PIXEL_KINDS, scene_pixels
+
+    data = load_dataset(push_data)
+    env = vision.dataset_scene(data.meta)
+    every = TINY_VISION.replace(
+        cloud=pointcloud.PointCloudSpec(
+            n_points=120, box_lo=vision.WORKSPACE_LO, box_hi=vision.WORKSPACE_HI
+        )
+    )
+    masked = every.replace(mask_arm=True)
+    m, d = env.model_at(0), jax.tree_util.tree_map(lambda x: x[0], env.init_data)
+
+    @jax.jit
+    @jax.vmap
+    def kept(q):
+        dk = mjx.kinematics(m, d.replace(qpos=q))
+        key = jax.random.PRNGKey(0)
+        return tuple(vision.render_frame(v, m, dk, key)[1].sum() for v in (every, masked))
+
+    plain, without_arm = (np.asarray(k) for k in kept(jnp.asarray(data.qpos)))
+    seen = scene_pixels(env, masked, data.qpos)
+    arm = np.array([s["arm"] for s in seen])
+    in_box = np.array([sum(s[k] for k in PIXEL_KINDS) for s in seen])
+    np.testing.assert_array_equal(plain, in_box)
+    np.testing.assert_array_equal(without_arm, in_box - arm)
+    np.testing.assert_array_equal([s["kept"] for s in seen], without_arm)
+    assert arm.max() > 0 and max(s["gripper"] for s in seen) > 0
 
 
 def test_point_cloud_policy_trains_and_restores(trained):

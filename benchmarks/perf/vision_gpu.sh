@@ -3,6 +3,9 @@
 #
 #   bash benchmarks/perf/vision_gpu.sh train WORK OUT   # train DP3 on pick_place_g0_states
 #   bash benchmarks/perf/vision_gpu.sh eval  WORK OUT   # loop speed, case 1 with the dp3 rows
+#   bash benchmarks/perf/vision_gpu.sh mask  WORK OUT   # DP3 trained without the arm's links in
+#                                                       # its clouds (--mask-arm), then case 1
+#                                                       # and case 3 with its dp3 rows
 #
 # WORK holds the training run, OUT what comes back: the exported policy as a tarball (unpack
 # it into results/policies/pick_place/, where the eval part and the sweep read it) and its
@@ -11,7 +14,8 @@
 # Sizes shrink for a CPU rehearsal through the environment: STEPS (training steps, 18000),
 # BATCH (2048), SWEEP_EPISODES (100), GRIPPERS (G0..G5), TP_BATCH (4096, the throughput batch),
 # DATA (the dataset, results/datasets/pick_place_g0_states), DP3_POLICY (where eval reads the
-# policy, results/policies/pick_place/dp3).
+# policy, results/policies/pick_place/dp3). `mask` packs dp3_mask.tar.gz (unpack into
+# results/policies/pick_place/) and writes {case1,case3,kuka_9cm}_vision_mask_arm.*.
 set -euo pipefail
 part=$1 work=$2 out=$3
 STEPS=${STEPS:-18000} BATCH=${BATCH:-2048} CKPT_EVERY=${CKPT_EVERY:-1000}
@@ -20,14 +24,36 @@ TP_BATCH=${TP_BATCH:-4096} DATA=${DATA:-results/datasets/pick_place_g0_states}
 STATE_POLICY=results/policies/pick_place/diffusion
 DP3_POLICY=${DP3_POLICY:-results/policies/pick_place/dp3}
 mkdir -p "$work" "$out"
-if [ "$part" = train ]; then
-  echo "== train dp3 $(date +%T)"
+train_dp3() {  # NAME [extra train arguments]: the shipped dp3 recipe, exported to WORK/NAME
+  local name=$1
+  shift
+  echo "== train $name $(date +%T)"
   python -m benchmarks.train --task pick_place --data "$DATA" --config small --seed 0 \
     --no-progress --checkpoint-every "$CKPT_EVERY" --batch-size "$BATCH" --learning-rate 1e-3 \
-    --steps "$STEPS" --out "$work/run_dp3" --observation pointcloud --camera scene \
-    --points 512 --export "$work/dp3"
-  tar -czf "$out/dp3.tar.gz" -C "$work" dp3
-  cp "$work/run_dp3/log.jsonl" "$out/dp3_log.jsonl"
+    --steps "$STEPS" --out "$work/run_$name" --observation pointcloud --camera scene \
+    --points 512 --export "$work/$name" "$@"
+  tar -czf "$out/$name.tar.gz" -C "$work" "$name"
+  cp "$work/run_$name/log.jsonl" "$out/${name}_log.jsonl"
+}
+if [ "$part" = train ]; then
+  train_dp3 dp3
+elif [ "$part" = mask ]; then
+  # Is it the arm in the picture? The same policy trained and run with the arm's links left
+  # out of every cloud (VisionConfig.mask_arm), on the Franka (case 1) and the Kuka (case 3).
+  [ -d "$work/dp3_mask" ] || train_dp3 dp3_mask --mask-arm
+  status=0
+  python -m benchmarks.sweep --task pick_place --robot franka --object block --platform-h 0.09 \
+    --grippers "$GRIPPERS" --methods dp3,dp3_ap,oracle --dp3-checkpoint "$work/dp3_mask" \
+    --episodes "$SWEEP_EPISODES" --quiet --out "$out/case1_vision_mask_arm.csv" || status=1
+  python -m benchmarks.sweep --task pick_place --robot kuka --object block --platform-h 0.22 \
+    --grippers G5,G6 --methods dp3,dp3_ap,oracle --dp3-checkpoint "$work/dp3_mask" \
+    --episodes "$SWEEP_EPISODES" --quiet --out "$out/case3_vision_mask_arm.csv" || status=1
+  # the Kuka with the training platform (9 cm): the arm apart from the platform
+  python -m benchmarks.sweep --task pick_place --robot kuka --object block --platform-h 0.09 \
+    --grippers G5,G6 --methods dp3,dp3_ap,oracle --dp3-checkpoint "$work/dp3_mask" \
+    --episodes "$SWEEP_EPISODES" --quiet --out "$out/kuka_9cm_vision_mask_arm.csv" || status=1
+  tail -n 14 "$out"/*_vision_mask_arm.md
+  exit "$status"
 elif [ "$part" = eval ]; then
   echo "== throughput $(date +%T)"
   python -m benchmarks.perf.vision_throughput --task pick_place \
@@ -38,7 +64,7 @@ elif [ "$part" = eval ]; then
     --grippers "$GRIPPERS" --methods dp,dp_ap,dp3,dp3_ap,oracle \
     --dp3-checkpoint "$DP3_POLICY" --episodes "$SWEEP_EPISODES" --out "$out/case1_vision.csv"
 else
-  echo "unknown part $part: train or eval" >&2
+  echo "unknown part $part: train, eval or mask" >&2
   exit 2
 fi
 echo "== done $(date +%T)"

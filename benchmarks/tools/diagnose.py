@@ -2,11 +2,13 @@
 
     python -m benchmarks.tools.diagnose --task pick_place --robot kuka --gripper G5 --method dp_ap \
         [--object block] [--platform-h 0.22] [--episodes 16] [--seed 0] [--policy DIR] \
-        [--max-steps N] [--option KEY=VALUE ...] [--out JSON] [--npz NPZ]
+        [--max-steps N] [--option KEY=VALUE ...] [--out JSON] [--npz NPZ] [--mask-arm]
 
 Runs the first ``--episodes`` episodes of a sweep cell (the sweep's keys,
 ``episode_keys(seed, 0, N)``: episode i here is episode i of the sweep's cell) with one
-diffusion method, recording every control step, and reports per episode:
+diffusion method (a state row such as ``dp_ap``, or a point-cloud row: ``dp3``, ``dp3_ap``,
+``ours_wo_ap``, ``ours``, whose policy defaults to ``results/policies/TASK/dp3`` or ``ours``),
+recording every control step, and reports per episode:
 
 - ``outcome`` and ``steps`` (the deciding step, as in the sweep);
 - ``close_step``: the first step whose commanded jaw opening is below the object's width (the
@@ -28,6 +30,11 @@ settings, the rows and a summary (means over successes and over failures); ``--n
 keeps the raw traces (obs, actions, controller targets, qpos; [N, T, ...]). Every argument is
 checked before anything is compiled; a problem prints one line to stderr and exits with
 code 2. Runs on any backend; on CPU keep ``--episodes`` small (a few minutes for 16).
+
+``--mask-arm`` (point-cloud rows only) shows the policy clouds without the arm's links
+(``VisionConfig.mask_arm``), whatever it was trained with: a diagnosis of what the links in
+the picture do to the policy, not a sweep result (the sweep always shows a policy the frames
+it was trained on).
 """
 
 from __future__ import annotations
@@ -58,7 +65,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--task", default="pick_place", help="pick_place, push or pour")
     parser.add_argument("--robot", default="franka", help="franka or kuka")
     parser.add_argument("--gripper", default="G0", help="catalogue id G0..G6")
-    parser.add_argument("--method", default="dp_ap", help="one diffusion method")
+    parser.add_argument(
+        "--method", default="dp_ap", help="one diffusion method (state or point-cloud row)"
+    )
     parser.add_argument("--object", default=None, help="block or banana (pick_place, push)")
     parser.add_argument("--platform-h", type=float, default=None, help="platform height (m)")
     parser.add_argument("--episodes", type=int, default=16)
@@ -70,21 +79,42 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--out", default=None, help=f"JSON path (default {DEFAULT_OUT})")
     parser.add_argument("--npz", default=None, help="also write the raw traces here")
+    parser.add_argument(
+        "--mask-arm",
+        action="store_true",
+        help="point-cloud rows: clouds without the arm's links, whatever the policy trained on",
+    )
     return parser
+
+
+def _method(text: str) -> str:
+    """The one diffusion row ``text`` names (state or point-cloud), else a ValueError."""
+    from dpadapt_jax.methods import METHODS
+
+    allowed = ", ".join(n for n, m in METHODS.items() if m.kind == "diffusion")
+    names = [m.strip() for m in text.split(",") if m.strip()]
+    if len(names) != 1:
+        raise ValueError(f"--method {text!r}: name one diffusion method; allowed: {allowed}")
+    spec = METHODS.get(names[0])
+    if spec is None or spec.kind != "diffusion":
+        raise ValueError(f"--method {names[0]!r} is not a diffusion method; allowed: {allowed}")
+    return spec.name
 
 
 def validate(args: argparse.Namespace) -> dict:
     """Checks every argument without compiling or writing anything; returns the plan."""
+    from benchmarks.common import open_policy
     from benchmarks.sweep import task_options
-    from benchmarks.tools.plot_trajectory import DEFAULT_POLICY, check_policy, parse_methods
+    from dpadapt_jax.methods import METHODS
     from envs.checks import check_range
     from envs.tasks import ALL_TASKS, make_config, task_class
+    from envs.tasks.base import OBS_SIZE
 
     check_scene(args.task, args.robot, args.gripper)
-    methods = parse_methods(args.method)
-    if len(methods) != 1:
-        raise ValueError(f"--method {args.method!r}: name one diffusion method")
-    method = methods[0]
+    method = _method(args.method)
+    kind = METHODS[method].policy  # diffusion (state), dp3 or ours (point-cloud)
+    if args.mask_arm and kind == "diffusion":
+        raise ValueError(f"--mask-arm goes with a point-cloud method, not {method!r}")
     objects = task_class(args.task).objects
     obj = args.object or objects[0]
     if obj not in objects:
@@ -109,8 +139,20 @@ def validate(args: argparse.Namespace) -> dict:
         if npz.suffix.lower() != ".npz":
             raise ValueError(f"--npz {str(npz)!r} must end with .npz")
         check_output_file("--npz", npz)
-    policy = Path(args.policy or DEFAULT_POLICY.format(task=args.task))
-    meta, loaded = check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup)
+    policy = Path(args.policy or f"results/policies/{args.task}/{kind}")
+    obs_dim = OBS_SIZE + (3 if ALL_TASKS[args.task][1].has_cup else 0)
+    meta, loaded = open_policy(
+        "--policy",
+        policy,
+        args.task,
+        obs_dim=obs_dim,
+        vision=kind != "diffusion",
+        grasp_map=kind == "ours",
+    )
+    if args.mask_arm:
+        policy_config = loaded[0]
+        vision = policy_config.vision.replace(mask_arm=True)
+        loaded = (policy_config.replace(vision=vision), *loaded[1:])
     return {
         "method": method,
         "object": obj,
@@ -215,6 +257,56 @@ def failure_contacts(model, qpos) -> list[dict]:
     return [{"geoms": list(p), "dist_mm": round(d * 1000, 2)} for p, d in sorted(found.items())]
 
 
+PIXEL_KINDS = ("arm", "gripper", "object", "platform", "table")
+
+
+def scene_pixels(env, vision, qpos):
+    """What the point-cloud policy's camera sees at positions ``qpos`` [F, nq]: per frame, the
+    pixels whose back-projected point falls in the crop box, by what their ray hit (counts
+    for each of `PIXEL_KINDS`; the arm is `envs.robots.ARM_BODIES`, the gripper the tool and
+    its fingers) and how many of those the cloud keeps (all but the arm's with
+    ``vision.mask_arm``). Rendered by the policy's own renderer, before the down-sampling to
+    its point count."""
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+    import numpy as np
+    from mujoco import mjx
+
+    from dpadapt_jax.pointcloud import crop
+    from envs.cameras import camera_pose, depth_to_points, geoms_of_bodies, render_depth_and_geom
+    from envs.robots import ARM_BODIES
+    from envs.scene import scene_ids
+
+    mj, m = env.mj_models[0], env.model_at(0)
+    d0 = jax.tree_util.tree_map(lambda x: x[0], env.init_data)
+    spec, cloud = vision.camera, vision.cloud
+
+    @jax.jit
+    @jax.vmap
+    def frame(q):
+        dk = mjx.kinematics(m, d0.replace(qpos=q))
+        depth, geom = render_depth_and_geom(spec, m, dk)
+        points, valid = depth_to_points(spec, depth, *camera_pose(spec, m, dk))
+        return geom.reshape(-1), crop(points, valid, cloud.box_lo, cloud.box_hi)
+
+    geom, inbox = (np.asarray(x) for x in frame(jnp.asarray(qpos, jnp.float32)))
+    platform = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_GEOM, "platform")
+    kinds = {
+        "arm": geoms_of_bodies(mj, ARM_BODIES),
+        "gripper": geoms_of_bodies(mj, ("tool", "finger_left", "finger_right")),
+        "object": np.asarray(scene_ids(mj).object_geoms, np.int32),
+        "platform": np.asarray([platform] if platform >= 0 else [], np.int32),
+    }
+    counts = {k: (np.isin(geom, ids) & inbox).sum(-1) for k, ids in kinds.items()}
+    counts["table"] = inbox.sum(-1) - sum(counts.values())  # the table and what else is there
+    kept = inbox.sum(-1) - (counts["arm"] if vision.mask_arm else 0)
+    return [
+        {**{k: int(counts[k][f]) for k in PIXEL_KINDS}, "kept": int(kept[f])}
+        for f in range(len(geom))
+    ]
+
+
 def summarize(rows: list[dict]) -> dict:
     import numpy as np
 
@@ -273,6 +365,15 @@ def main(argv: list[str] | None = None) -> int:
         if outcome != "success":
             row["contacts"] = failure_contacts(model, cell["qpos"][i, max(length - 1, 0)])
         rows.append(row)
+    vision = plan["loaded"][0].vision
+    if vision is not None:  # what the camera saw at the start and where the jaws closed
+        ends = [r["close_step"] for r in rows]
+        ends = [max(r["steps"] - 1, 0) if e is None else e for r, e in zip(rows, ends, strict=True)]
+        at = [0] * len(rows) + ends
+        frames = cell["qpos"][np.tile(np.arange(len(rows)), 2), at]
+        seen = scene_pixels(env, vision, frames)
+        for i, row in enumerate(rows):
+            row["pixels_start"], row["pixels_close"] = seen[i], seen[len(rows) + i]
         print(
             f"ep {i:3d} {outcome:13s} steps {length:3d} close {row['close_step']} "
             f"shift@close {_mm(row['close_object_shift'])} "
@@ -297,10 +398,12 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "policy": str(plan["policy"]),
         "policy_step": plan["meta"].get("exported_from_step"),
+        "mask_arm": bool(args.mask_arm),
         "object_width": cell["width"],
         "fingertip_offset": gripper.fingertip_offset,
         "units": "m (distances), m per 10 Hz step (speeds)",
         "summary": summarize(rows),
+        **({} if vision is None else {"pixels_mean": _pixel_means(rows)}),
         "rows": rows,
     }
     write_json(plan["out"], doc, indent=1)
@@ -313,6 +416,17 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(doc["summary"]))
     print(f"wrote {plan['out']}" + (f" and {plan['npz']}" if plan["npz"] else ""))
     return 0
+
+
+def _pixel_means(rows: list[dict]) -> dict:
+    """Mean `scene_pixels` counts over the episodes, at the start and where the jaws closed."""
+    import numpy as np
+
+    return {
+        when: {k: round(float(np.mean([r[f"pixels_{when}"][k] for r in rows])), 1) for k in keys}
+        for when in ("start", "close")
+        for keys in [rows[0][f"pixels_{when}"].keys()]
+    }
 
 
 def _mm(value) -> str:

@@ -7,7 +7,9 @@
 #   bash benchmarks/perf/warp_gpu.sh loop WORK OUT      # the full loop at 16,384 envs with Warp
 #   bash benchmarks/perf/warp_gpu.sh sweep WORK OUT     # Table I case 1 (5,400 episodes) with Warp
 #   bash benchmarks/perf/warp_gpu.sh contacts WORK OUT  # Warp's contact and row use per phase
-#   bash benchmarks/perf/warp_gpu.sh all WORK OUT       # all five, in that order
+#   bash benchmarks/perf/warp_gpu.sh render WORK OUT    # MuJoCo Warp's depth renderer against the
+#                                                       # JAX ray caster: agreement, frames/s
+#   bash benchmarks/perf/warp_gpu.sh all WORK OUT       # all six: tests, render, then the rest
 #
 # It needs warp-lang importable (the 149 MB wheel travels in parts: benchmarks/perf/wheel_parts.py
 # and results/README.md, "Next on the GPU"). `all` runs past one call's 10 minutes; start it with
@@ -16,12 +18,13 @@
 #   bash benchmarks/perf/detached.sh wait /tmp/warp 530 $OUT
 # Every part writes its JSON/CSV into OUT as it finishes; a part that fails is reported and the
 # next one runs. Sizes shrink through the environment for a CPU rehearsal: BATCHES (physics
-# batches, 4096,16384), LOOP_BATCH (16384), EPISODES (case-1 episodes per cell, 100), REPEATS (2).
+# batches, 4096,16384), LOOP_BATCH (16384), EPISODES (case-1 episodes per cell, 100), REPEATS (2),
+# RENDER_BATCHES (1024,4096).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 part=$1 work=$2 out=$3
 BATCHES=${BATCHES:-4096,16384} LOOP_BATCH=${LOOP_BATCH:-16384} EPISODES=${EPISODES:-100}
-REPEATS=${REPEATS:-2}
+REPEATS=${REPEATS:-2} RENDER_BATCHES=${RENDER_BATCHES:-1024,4096}
 mkdir -p "$work" "$out"
 self=${BASH_SOURCE[0]}
 tp="python -m benchmarks.perf.throughput"
@@ -69,15 +72,24 @@ case "$part" in
     run contacts_warp python -m benchmarks.perf.contacts --task pick_place --robot franka \
       --grippers G0,G1,G2,G3,G4,G5 --episodes 16 --backend warp --out "$out/contacts_warp.json"
     ;;
+  render)
+    # the test suite's conftest puts JAX on the CPU unless JAX_PLATFORMS says otherwise
+    status=0
+    run render_tests env JAX_PLATFORMS=cuda python -m pytest -q -p no:xdist -o addopts="" \
+      tests/test_warp_depth.py || status=1
+    run render_bench python -m benchmarks.perf.warp_depth_bench --batch "$RENDER_BATCHES" \
+      --camera scene,hand --repeats 3 --out "$out/warp_depth.json" || status=1
+    exit "$status"
+    ;;
   all)
     status=0
-    for p in tests physics loop sweep contacts; do
+    for p in tests render physics loop sweep contacts; do
       bash "$self" "$p" "$work" "$out" || status=1
     done
     exit "$status"
     ;;
   *)
-    echo "unknown part $part: tests, physics, loop, sweep, contacts or all" >&2
+    echo "unknown part $part: tests, render, physics, loop, sweep, contacts or all" >&2
     exit 2
     ;;
 esac

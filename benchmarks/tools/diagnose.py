@@ -87,31 +87,20 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _method(text: str) -> str:
-    """The one diffusion row ``text`` names (state or point-cloud), else a ValueError."""
-    from dpadapt_jax.methods import METHODS
-
-    allowed = ", ".join(n for n, m in METHODS.items() if m.kind == "diffusion")
-    names = [m.strip() for m in text.split(",") if m.strip()]
-    if len(names) != 1:
-        raise ValueError(f"--method {text!r}: name one diffusion method; allowed: {allowed}")
-    spec = METHODS.get(names[0])
-    if spec is None or spec.kind != "diffusion":
-        raise ValueError(f"--method {names[0]!r} is not a diffusion method; allowed: {allowed}")
-    return spec.name
-
-
 def validate(args: argparse.Namespace) -> dict:
     """Checks every argument without compiling or writing anything; returns the plan."""
-    from benchmarks.common import open_policy
-    from benchmarks.sweep import task_options
+    from benchmarks.sweep import POLICY_ROOT, task_options
+    from benchmarks.tools.plot_trajectory import check_policy, parse_methods
     from dpadapt_jax.methods import METHODS
     from envs.checks import check_range
     from envs.tasks import ALL_TASKS, make_config, task_class
-    from envs.tasks.base import OBS_SIZE
 
     check_scene(args.task, args.robot, args.gripper)
-    method = _method(args.method)
+    rows = [name for name, spec in METHODS.items() if spec.kind == "diffusion"]
+    methods = parse_methods(args.method, rows)
+    if len(methods) != 1:
+        raise ValueError(f"--method {args.method!r}: name one diffusion method")
+    method = methods[0]
     kind = METHODS[method].policy  # diffusion (state), dp3 or ours (point-cloud)
     if args.mask_arm and kind == "diffusion":
         raise ValueError(f"--mask-arm goes with a point-cloud method, not {method!r}")
@@ -139,16 +128,8 @@ def validate(args: argparse.Namespace) -> dict:
         if npz.suffix.lower() != ".npz":
             raise ValueError(f"--npz {str(npz)!r} must end with .npz")
         check_output_file("--npz", npz)
-    policy = Path(args.policy or f"results/policies/{args.task}/{kind}")
-    obs_dim = OBS_SIZE + (3 if ALL_TASKS[args.task][1].has_cup else 0)
-    meta, loaded = open_policy(
-        "--policy",
-        policy,
-        args.task,
-        obs_dim=obs_dim,
-        vision=kind != "diffusion",
-        grasp_map=kind == "ours",
-    )
+    policy = Path(args.policy or POLICY_ROOT / args.task / kind)
+    meta, loaded = check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup, kind)
     if args.mask_arm:
         policy_config = loaded[0]
         vision = policy_config.vision.replace(mask_arm=True)

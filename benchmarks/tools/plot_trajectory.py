@@ -71,6 +71,7 @@ import os
 import subprocess
 import sys
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 from benchmarks.common import (
@@ -149,17 +150,20 @@ def _parser() -> argparse.ArgumentParser:
 # --- validation -------------------------------------------------------------------------------
 
 
-def parse_methods(text: str) -> list[str]:
+def parse_methods(text: str, rows: Sequence[str] | None = None) -> list[str]:
+    """The methods of the comma list ``text``, each one of ``rows`` (default: the state
+    policy's diffusion rows, `dpadapt_jax.methods.DIFFUSION_METHODS`), none twice."""
     from dpadapt_jax.methods import DIFFUSION_METHODS, METHODS
 
+    rows = DIFFUSION_METHODS if rows is None else tuple(rows)
     methods = [m.strip() for m in text.split(",") if m.strip()]
-    allowed = ", ".join(DIFFUSION_METHODS)
+    allowed = ", ".join(rows)
     if not methods:
         raise ValueError(f"--methods {text!r} names no method; allowed: {allowed}")
     for m in methods:
         if m not in METHODS:
             raise ValueError(f"unknown method {m!r} in --methods; allowed: {allowed}")
-        if m not in DIFFUSION_METHODS:
+        if m not in rows:
             raise ValueError(f"method {m!r} is not a diffusion method; allowed: {allowed}")
     if len(set(methods)) != len(methods):
         raise ValueError(f"--methods {text!r} names a method twice")
@@ -234,10 +238,15 @@ def validate(args: argparse.Namespace) -> dict:
     }
 
 
-def check_policy(policy: Path, task: str, has_cup: bool) -> tuple[dict, tuple]:
+def check_policy(
+    policy: Path, task: str, has_cup: bool, source: str | None = None
+) -> tuple[dict, tuple]:
     """ValueError naming --policy unless ``policy`` is an exported diffusion policy of
-    ``task``, its weights included (read in full, compiling nothing); returns its meta and
-    `dpadapt_jax.checkpoint.load_policy`'s (config, params, normalizer)."""
+    ``task``, its weights included (read in full, compiling nothing), and, with ``source``
+    (a key of `dpadapt_jax.methods.POLICIES`), one that sees point clouds and the grasp map
+    as that trained policy does; returns its meta and `dpadapt_jax.checkpoint.load_policy`'s
+    (config, params, normalizer)."""
+    from dpadapt_jax.methods import POLICIES
     from envs.tasks.base import OBS_SIZE
 
     if not policy.is_dir():
@@ -247,7 +256,10 @@ def check_policy(policy: Path, task: str, has_cup: bool) -> tuple[dict, tuple]:
         )
     from benchmarks.common import open_policy
 
-    return open_policy("--policy", policy, task, obs_dim=OBS_SIZE + (3 if has_cup else 0))
+    kinds = {}
+    if source is not None:
+        kinds = {"vision": POLICIES[source].vision, "grasp_map": POLICIES[source].grasp_map}
+    return open_policy("--policy", policy, task, obs_dim=OBS_SIZE + (3 if has_cup else 0), **kinds)
 
 
 # --- rendering backend ------------------------------------------------------------------------

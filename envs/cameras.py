@@ -182,18 +182,20 @@ DEFAULT_CAMERAS = (SCENE_CAMERA, HAND_CAMERA)
 # Pose and pixel rays
 
 
+def _names(m, addresses) -> list[str]:
+    """The names at ``addresses`` (e.g. ``m.name_siteadr``) of the static name table of a C
+    model or an `mjx.Model`."""
+    table = bytes(m.names)
+    return [table[a : table.index(b"\0", a)].decode() for a in np.asarray(addresses).tolist()]
+
+
 def _site_id(m, name: str) -> int:
     """Id of site ``name`` in a C model or an `mjx.Model` (from its static name table)."""
     if isinstance(m, mujoco.MjModel):
         sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, name)
     else:
-        names = m.names
-        sid = -1
-        for i, adr in enumerate(np.asarray(m.name_siteadr)):
-            end = names.index(b"\0", int(adr))
-            if names[int(adr) : end].decode() == name:
-                sid = i
-                break
+        sites = _names(m, m.name_siteadr)
+        sid = sites.index(name) if name in sites else -1
     if sid < 0:
         raise ValueError(f"the model has no site {name!r} (a camera with mount 'flange' needs it)")
     return int(sid)
@@ -341,10 +343,7 @@ def geoms_of_bodies(m, bodies: Sequence[str]) -> np.ndarray:
     """Static ids of the geoms on the bodies named ``bodies`` (of an `mjx.Model` or a
     `mujoco.MjModel`; a name that is not a body is a ValueError). Compare them with the geom
     ids of `render_depth_and_geom` to tell which pixels see those bodies."""
-    names = bytes(m.names)
-    body_names = [
-        names[a : names.index(b"\0", a)].decode() for a in np.asarray(m.name_bodyadr).tolist()
-    ]
+    body_names = _names(m, m.name_bodyadr)
     missing = sorted(set(bodies) - set(body_names))
     if missing:
         raise ValueError(f"bodies {missing} are not in the model; it has {body_names}")

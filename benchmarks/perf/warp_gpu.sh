@@ -42,7 +42,8 @@ run() {  # name, then the command: its log in OUT/name.log, its wall time and st
 
 case "$part" in
   tests)
-    run tests python -m pytest -q -p no:xdist -o addopts="" \
+    # on the card (the test suite's conftest puts JAX on the CPU unless JAX_PLATFORMS says otherwise)
+    run tests env JAX_PLATFORMS=cuda python -m pytest -q -p no:xdist -o addopts="" \
       tests/test_physics_backends.py tests/test_contacts.py
     ;;
   physics)

@@ -89,3 +89,22 @@ def test_runs_before_the_project_dependencies_are_installed():
         [sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, check=True
     )
     assert out.stdout.strip() == "[]", out
+
+
+def test_a_folder_moved_aside_leaves_room_for_larger_parts(tmp_path, capsys):
+    """The shipped policies are moved out of the tree for the carrying calls: --aside takes
+    their bytes off the tree, so the parts may be that much larger."""
+    policies = wp.tree_bytes(REPO, []) - wp.tree_bytes(REPO, [], ("results/policies",))
+    assert policies > 2**20  # the shipped policies are tracked, and counted without --aside
+    wheel = tmp_path / "big-1.0-py3-none-any.whl"
+    wheel.write_bytes(os.urandom(3 * 2**20))
+    limit = wp.tree_bytes(REPO, []) / 2**20 + wp.MARGIN_MIB + 1.0
+    sizes = []
+    for extra in ([], ["--aside", "results/policies"]):
+        out_dir = tmp_path / f"parts{len(extra)}"
+        code, _ = run(["split", wheel, "--out", out_dir, "--limit-mib", limit, *extra], capsys)
+        assert code == 0
+        sizes.append(max(p["bytes"] for p in wp.read_manifest(out_dir)["parts"]))
+    assert sizes[0] <= 2**20 < sizes[1] <= 2**20 + policies
+    code, out = run(["split", wheel, "--out", tmp_path / "x", "--aside", "/abs"], capsys)
+    assert code == 2 and "--aside '/abs': give a folder inside the repository" in out.err

@@ -12,7 +12,9 @@ tree (under /tmp) for as long as calls follow each other within its idle time. S
     python -m benchmarks.perf.wheel_parts join /tmp/wheelparts --out /tmp/wheels
 
 ``split`` sizes the parts from the limit minus what the tree already takes (``git ls-files``,
-plus the paths given with ``--beside``) and a margin; ``gather`` copies the parts it is given
+plus the paths given with ``--beside``, less the tracked folders given with ``--aside``: a
+tree larger than one call, e.g. with the shipped policies, travels with them moved out of it,
+and they travel as parts too) and a margin; ``gather`` copies the parts it is given
 and checks each one's sha256, then says which are still missing; ``join`` checks that all are
 there, joins them, checks the whole wheel's sha256 and writes it under its own name. Every
 step exits 2 with one line on bad input or a checksum that does not match. Keep the parts'
@@ -54,12 +56,16 @@ def _write(path: Path, data: bytes) -> None:
     tmp.replace(path)
 
 
-def tree_bytes(repo: Path, beside: list[Path]) -> int:
-    """What travels anyway: the tracked files (and ``beside``, e.g. a wheels folder)."""
+def tree_bytes(repo: Path, beside: list[Path], aside: tuple[str, ...] = ()) -> int:
+    """What travels anyway: the tracked files (and ``beside``, e.g. a wheels folder), less
+    those under the folders of ``aside`` (paths relative to the repository), which are moved
+    out of the working tree for the carrying calls."""
     out = subprocess.run(
         ["git", "ls-files", "-z"], cwd=repo, capture_output=True, check=True
     ).stdout.decode()
-    files = [repo / name for name in out.split("\0") if name]
+    prefixes = tuple(a.strip("/") + "/" for a in aside)
+    names = [n for n in out.split("\0") if n and not (prefixes and n.startswith(prefixes))]
+    files = [repo / name for name in names]
     total = sum(f.stat().st_size for f in files if f.is_file())
     for path in beside:
         items = path.rglob("*") if path.is_dir() else [path]
@@ -154,6 +160,12 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--out", required=True, help="folder for the parts (ignored by git)")
     s.add_argument("--limit-mib", type=float, default=LIMIT_MIB, help="a call's carry limit")
     s.add_argument("--beside", action="append", default=[], help="a path carried beside a part")
+    s.add_argument(
+        "--aside",
+        action="append",
+        default=[],
+        help="a tracked folder moved out of the tree for the carrying calls (not counted)",
+    )
     g = sub.add_parser("gather", help="collect the carried parts (on the device)")
     g.add_argument("src")
     g.add_argument("dest")
@@ -169,7 +181,11 @@ def main(argv: list[str] | None = None) -> int:
             if out.exists() and any(out.iterdir()):
                 raise ValueError(f"--out {args.out!r} exists and is not empty")
             repo = Path(__file__).resolve().parents[2]
-            room = args.limit_mib * 2**20 - tree_bytes(repo, [Path(b) for b in args.beside])
+            for folder in args.aside:
+                if Path(folder).is_absolute() or ".." in Path(folder).parts:
+                    raise ValueError(f"--aside {folder!r}: give a folder inside the repository")
+            beside = [Path(b) for b in args.beside]
+            room = args.limit_mib * 2**20 - tree_bytes(repo, beside, tuple(args.aside))
             part = int(room - MARGIN_MIB * 2**20)
             if part < 2**20:
                 raise ValueError(

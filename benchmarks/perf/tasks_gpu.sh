@@ -29,6 +29,10 @@
 #                                                     # pour with every method on the Franka
 #                                                     # beside the adapting methods on G2/G5
 #                                                     # without the tilt map (tilt_map=false)
+#   bash benchmarks/perf/tasks_gpu.sh flip WORK OUT   # for the cubic default: the heatmap and
+#                                                     # case 2 with the tilt-noise policy, and
+#                                                     # pour with every method on the Franka
+#                                                     # (pour_default, the tilt map on)
 #   bash benchmarks/perf/tasks_gpu.sh rest WORK OUT   # what the first run (git d796e53) left, and
 #                                                     # the pick-and-place policies for the cubic
 #                                                     # default: pour_default and pick's two
@@ -357,6 +361,25 @@ case "$part" in
     tail -n 14 "$out"/push_above_*_tilt_noise.md
     exit "$status"
     ;;
+  flip)
+    # What the cubic default still needs from the state policies (results/README.md, "Next
+    # on the GPU"): the heatmap and case 2 with the tilt-noise policy, compared with the
+    # shipped hold sweeps, and pour with every method on the Franka with the tilt map on
+    # (pour_default retrained: it is not shipped), beside the sweeps.
+    echo "== the state policies' sweeps for the cubic default $(date +%T)"
+    noise_policy=results/policies/pick_place/diffusion_cubic_tilt_noise
+    [ -d "$work/pour_bc" ] || cp -r results/policies/pour/bc_cubic "$work/pour_bc"
+    status=0
+    cubic_sweeps tilt_noise "--checkpoint $noise_policy --bc-checkpoint \
+results/policies/pick_place/bc_cubic" heatmap case2 > "$out/flip_pick.log" 2>&1 &
+    pick=$!
+    train_pour_default
+    POUR_POLICY=pour_default POUR_KUKA="" bash "$self" pour "$work" "$out" > "$out/pour.log" 2>&1 \
+      || status=1
+    wait "$pick" || status=1
+    tail -n 30 "$out/flip_pick.log" "$out/pour.log"
+    exit "$status"
+    ;;
   last)
     echo "== what the second run (git 2782b97) left: pour on the Franka, the heatmap $(date +%T)"
     # the shipped policies where they exist; pour's default network is not shipped
@@ -382,7 +405,7 @@ case "$part" in
     exit "$status"
     ;;
   *)
-    echo "unknown part $part: train, base, pour, push, all, rerun, pick, heatmap, rest, last or noise" >&2
+    echo "unknown part $part: train, base, pour, push, all, rerun, pick, heatmap, rest, last, noise or flip" >&2
     exit 2
     ;;
 esac

@@ -6,6 +6,11 @@
 #   bash benchmarks/perf/vision_gpu.sh mask  WORK OUT   # DP3 trained without the arm's links in
 #                                                       # its clouds (--mask-arm), then case 1
 #                                                       # and case 3 with its dp3 rows
+#   bash benchmarks/perf/vision_gpu.sh cubic WORK OUT  # the point-cloud policies for the cubic
+#                                                       # default: dp3 and ours trained on the
+#                                                       # cubic demonstrations with tilt noise,
+#                                                       # then Table I's cases 1-3 with every
+#                                                       # paper row and cubic servos
 #
 # WORK holds the training run, OUT what comes back: the exported policy as a tarball (unpack
 # it into results/policies/pick_place/, where the eval part and the sweep read it) and its
@@ -15,7 +20,12 @@
 # BATCH (2048), SWEEP_EPISODES (100), GRIPPERS (G0..G5), TP_BATCH (4096, the throughput batch),
 # DATA (the dataset, results/datasets/pick_place_g0_states), DP3_POLICY (where eval reads the
 # policy, results/policies/pick_place/dp3). `mask` packs dp3_mask.tar.gz (unpack into
-# results/policies/pick_place/) and writes {case1,case3,kuka_9cm}_vision_mask_arm.*.
+# results/policies/pick_place/) and writes {case1,case3,kuka_9cm}_vision_mask_arm.*; a
+# WORK/dp3_mask already there (the shipped one, copied) is used instead of training it.
+# `cubic` packs dp3_cubic.tar.gz and ours_cubic.tar.gz and writes case{1,2,3}_vision_cubic.*
+# (the state rows from pick_place/diffusion_cubic_tilt_noise, BC from bc_cubic; TILT_NOISE deg
+# of tilt noise, 0.5; CUBIC_DATA, results/datasets/pick_place_g0_cubic; GGCNN, the shipped
+# grasp network).
 set -euo pipefail
 part=$1 work=$2 out=$3
 STEPS=${STEPS:-18000} BATCH=${BATCH:-2048} CKPT_EVERY=${CKPT_EVERY:-1000}
@@ -54,6 +64,26 @@ elif [ "$part" = mask ]; then
     --episodes "$SWEEP_EPISODES" --quiet --out "$out/kuka_9cm_vision_mask_arm.csv" || status=1
   tail -n 14 "$out"/*_vision_mask_arm.md
   exit "$status"
+elif [ "$part" = cubic ]; then
+  # The cubic servos as every task's default need point-cloud policies that learnt their
+  # motion, and that do not key on sub-degree tool tilts (the state policy's lesson).
+  DATA=${CUBIC_DATA:-results/datasets/pick_place_g0_cubic}
+  noise=${TILT_NOISE:-0.5} ggcnn=${GGCNN:-results/policies/grasp/ggcnn}
+  [ -d "$work/dp3_cubic" ] || train_dp3 dp3_cubic --tilt-noise-deg "$noise" &
+  [ -d "$work/ours_cubic" ] || train_dp3 ours_cubic --tilt-noise-deg "$noise" --grasp-map "$ggcnn" &
+  wait
+  status=0
+  for case in case1 case2 case3; do
+    # shellcheck disable=SC2046
+    python -m benchmarks.sweep $(python -c "from benchmarks import reproduce; \
+print(reproduce.EXPERIMENTS['${case}_vision'][0])") --option servo=cubic \
+      --checkpoint results/policies/pick_place/diffusion_cubic_tilt_noise \
+      --bc-checkpoint results/policies/pick_place/bc_cubic --dp3-checkpoint "$work/dp3_cubic" \
+      --ours-checkpoint "$work/ours_cubic" --episodes "$SWEEP_EPISODES" --seed 0 --quiet \
+      --out "$out/${case}_vision_cubic.csv" || status=1
+  done
+  tail -n 14 "$out"/case*_vision_cubic.md
+  exit "$status"
 elif [ "$part" = eval ]; then
   echo "== throughput $(date +%T)"
   python -m benchmarks.perf.vision_throughput --task pick_place \
@@ -64,7 +94,7 @@ elif [ "$part" = eval ]; then
     --grippers "$GRIPPERS" --methods dp,dp_ap,dp3,dp3_ap,oracle \
     --dp3-checkpoint "$DP3_POLICY" --episodes "$SWEEP_EPISODES" --out "$out/case1_vision.csv"
 else
-  echo "unknown part $part: train, eval or mask" >&2
+  echo "unknown part $part: train, eval, mask or cubic" >&2
   exit 2
 fi
 echo "== done $(date +%T)"

@@ -1,8 +1,12 @@
 #!/bin/bash
 # The GPU measurements of results/perf/ in three stages, each one device call:
 #
-#   LIMIT=560 bash benchmarks/perf/perf_suite.sh A|B|C OUTDIR
+#   LIMIT=560 [BACKEND=jax|warp] bash benchmarks/perf/perf_suite.sh A|B|C OUTDIR
 #
+# BACKEND (jax, the default, or warp: MJX-Warp, which needs warp-lang) steps every MJX part;
+# with warp the parts' names (and so their walls and caps) end in _warp, and stage A on an
+# H100 measures the whole record at 16,384 envs as on other cards (the H100 record it would
+# merge into is the JAX backend's).
 # A: the full loop at 16,384 envs (on an H100 merged into a copy of the H100 record; on other
 #    cards with the sequential and threaded references and physics at the same batch), then
 #    the case-1 sweep (H100) or physics with XLA's triton GEMM flag (other cards).
@@ -27,17 +31,21 @@ STAGE=${1:?stage A, B or C}; OUTDIR=${2:?output directory}
 LIMIT=${LIMIT:-540}
 [[ $LIMIT =~ ^[0-9]+$ ]] && ((LIMIT >= 60 && LIMIT <= 86400)) ||
   { echo "perf_suite.sh: LIMIT=$LIMIT: allowed an integer in [60, 86400] (seconds)" >&2; exit 2; }
+BACKEND=${BACKEND:-jax}
+[[ $BACKEND == jax || $BACKEND == warp ]] ||
+  { echo "perf_suite.sh: BACKEND=$BACKEND: allowed jax or warp" >&2; exit 2; }
+SFX=""; [[ $BACKEND == warp ]] && SFX=_warp
 START=$(date +%s)
 R=$OUTDIR/r; mkdir -p "$R"
 { nvidia-smi --query-gpu=name,clocks.sm,clocks.mem,memory.total --format=csv
   python3 -c "import jax, mujoco; print(jax.__version__, mujoco.__version__, jax.devices())"
 } > "$R/card.txt" 2>&1
 CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
-echo "card: ${CARD:-none}, stage $STAGE"
+echo "card: ${CARD:-none}, stage $STAGE, backend $BACKEND"
 FAILED=""
 pack() { tar czf "$OUTDIR/perf.tgz" -C "$OUTDIR" r; }
-part() {  # part NAME DEFAULT_CAP_S CMD...
-  local name=$1 cap; shift
+part() {  # part NAME DEFAULT_CAP_S CMD...  (NAME gets the backend's suffix)
+  local name=$1$SFX cap; shift
   cap=$(python3 -m benchmarks.perf.part_walls cap "${CARD:-cpu}" "$name" "$1") || cap=$1
   shift
   local rem=$((LIMIT - ($(date +%s) - START) - 15))
@@ -58,7 +66,7 @@ part() {  # part NAME DEFAULT_CAP_S CMD...
   tail -25 "$R/$name.log"
   pack
 }
-TP="python3 -m benchmarks.perf.throughput"
+TP="python3 -m benchmarks.perf.throughput --backend $BACKEND"
 sweep() { part sweep 330 $TP --parts sweep --out "$R/sweep.json"; }
 triton() {
   XLA_FLAGS=--xla_gpu_triton_gemm_any=true part triton16k 240 $TP --batch 16384 \
@@ -66,7 +74,7 @@ triton() {
 }
 case $STAGE in
 A)
-  if [[ $CARD == *H100* ]]; then
+  if [[ $CARD == *H100* && $BACKEND == jax ]]; then
     cp results/perf/nvidia-h100-80gb-hbm3.json "$R/dev.json"
     part loop16k 560 $TP --batch 16384 --parts loop --repeats 1 --out "$R/dev.json" --merge
     sweep
@@ -78,7 +86,7 @@ A)
   fi
   ;;
 B)
-  if [[ $CARD == *H100* ]]; then triton; else sweep; fi
+  if [[ $CARD == *H100* && $BACKEND == jax ]]; then triton; else sweep; fi
   part edge16k 240 $TP --batch 16384 --parts physics --repeats 2 --pad-contact edge \
     --out "$R/physics_edge.json"
   part roofline 120 python3 -m benchmarks.perf.roofline --out "$R/roofline.json"

@@ -11,7 +11,7 @@
 #    cards with the sequential and threaded references and physics at the same batch), then
 #    the case-1 sweep (H100) or physics with XLA's triton GEMM flag (other cards).
 # B: the sweep or the triton flag (whichever A did not run), physics with the edge-capsule
-#    pads, the roofline on the card.
+#    pads, the roofline on the card (JAX backend only).
 # C: the replay of the loop's actions at 4,096, physics at 256, 1,024 and 4,096 (the plot).
 #
 # Each part is capped (and the whole stage by LIMIT seconds): its cap is 1.5 x what it took
@@ -89,7 +89,8 @@ B)
   if [[ $CARD == *H100* && $BACKEND == jax ]]; then triton; else sweep; fi
   part edge16k 240 $TP --batch 16384 --parts physics --repeats 2 --pad-contact edge \
     --out "$R/physics_edge.json"
-  part roofline 120 python3 -m benchmarks.perf.roofline --out "$R/roofline.json"
+  # the roofline counts the JAX backend's step: it has nothing to say of Warp's
+  [[ $BACKEND == jax ]] && part roofline 120 python3 -m benchmarks.perf.roofline --out "$R/roofline.json"
   ;;
 C)
   part replay4k 220 $TP --batch 4096 --parts replay --repeats 1 --out "$R/replay.json"

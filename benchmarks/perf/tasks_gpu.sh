@@ -92,6 +92,11 @@ train() {  # name, then benchmarks.train's arguments
   echo "== trained $name $(date +%T)"
 }
 
+# pour's BC into WORK/pour_bc unless it is there: the shipped one (results/policies/pour/bc_cubic)
+shipped_pour_bc() {
+  [ -d "$work/pour_bc" ] || cp -r results/policies/pour/bc_cubic "$work/pour_bc"
+}
+
 # pour's default network into WORK/pour_default unless it is there (it is not shipped)
 train_pour_default() {
   [ -d "$work/pour_default" ] && return 0
@@ -287,7 +292,7 @@ case "$part" in
   rest)
     echo "== the rest of the first run, and pick-and-place for the cubic default $(date +%T)"
     # pour's BC is shipped (results/policies/pour/bc_cubic); the default network is not
-    [ -d "$work/pour_bc" ] || cp -r results/policies/pour/bc_cubic "$work/pour_bc"
+    shipped_pour_bc
     status=0
     bash "$self" pick_train "$work" "$out" > "$out/pick_train.log" 2>&1 &
     pick=$!
@@ -368,7 +373,7 @@ case "$part" in
     # (pour_default retrained: it is not shipped), beside the sweeps.
     echo "== the state policies' sweeps for the cubic default $(date +%T)"
     noise_policy=results/policies/pick_place/diffusion_cubic_tilt_noise
-    [ -d "$work/pour_bc" ] || cp -r results/policies/pour/bc_cubic "$work/pour_bc"
+    shipped_pour_bc
     status=0
     cubic_sweeps tilt_noise "--checkpoint $noise_policy --bc-checkpoint \
 results/policies/pick_place/bc_cubic" heatmap case2 > "$out/flip_pick.log" 2>&1 &
@@ -383,7 +388,7 @@ results/policies/pick_place/bc_cubic" heatmap case2 > "$out/flip_pick.log" 2>&1 
   last)
     echo "== what the second run (git 2782b97) left: pour on the Franka, the heatmap $(date +%T)"
     # the shipped policies where they exist; pour's default network is not shipped
-    [ -d "$work/pour_bc" ] || cp -r results/policies/pour/bc_cubic "$work/pour_bc"
+    shipped_pour_bc
     [ -d "$work/pick_cubic" ] || cp -r results/policies/pick_place/diffusion_cubic "$work/pick_cubic"
     status=0
     bash "$self" heatmap "$work" "$out" > "$out/heatmap.log" 2>&1 &

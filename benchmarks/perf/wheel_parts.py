@@ -64,7 +64,7 @@ def tree_bytes(repo: Path, beside: list[Path], aside: tuple[str, ...] = ()) -> i
         ["git", "ls-files", "-z"], cwd=repo, capture_output=True, check=True
     ).stdout.decode()
     prefixes = tuple(a.strip("/") + "/" for a in aside)
-    names = [n for n in out.split("\0") if n and not (prefixes and n.startswith(prefixes))]
+    names = [n for n in out.split("\0") if n and not n.startswith(prefixes)]
     files = [repo / name for name in names]
     total = sum(f.stat().st_size for f in files if f.is_file())
     for path in beside:

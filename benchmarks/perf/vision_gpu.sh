@@ -69,19 +69,27 @@ elif [ "$part" = cubic ]; then
   # motion, and that do not key on sub-degree tool tilts (the state policy's lesson).
   DATA=${CUBIC_DATA:-results/datasets/pick_place_g0_cubic}
   noise=${TILT_NOISE:-0.5} ggcnn=${GGCNN:-results/policies/grasp/ggcnn}
-  [ -d "$work/dp3_cubic" ] || train_dp3 dp3_cubic --tilt-noise-deg "$noise" &
-  [ -d "$work/ours_cubic" ] || train_dp3 ours_cubic --tilt-noise-deg "$noise" --grasp-map "$ggcnn" &
-  wait
-  status=0
-  for case in case1 case2 case3; do
+  status=0 pids=()
+  [ -d "$work/dp3_cubic" ] || { train_dp3 dp3_cubic --tilt-noise-deg "$noise" & pids+=($!); }
+  [ -d "$work/ours_cubic" ] || {
+    train_dp3 ours_cubic --tilt-noise-deg "$noise" --grasp-map "$ggcnn" & pids+=($!)
+  }
+  for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+  [ "$status" = 0 ] || exit 1
+  # the three cases side by side (each sweep resumes from its CSV when rerun)
+  pids=()
+  for case in case3 case1 case2; do
+    echo "== ${case}_vision with cubic servos $(date +%T)"
     # shellcheck disable=SC2046
     python -m benchmarks.sweep $(python -c "from benchmarks import reproduce; \
 print(reproduce.EXPERIMENTS['${case}_vision'][0])") --option servo=cubic \
       --checkpoint results/policies/pick_place/diffusion_cubic_tilt_noise \
       --bc-checkpoint results/policies/pick_place/bc_cubic --dp3-checkpoint "$work/dp3_cubic" \
       --ours-checkpoint "$work/ours_cubic" --episodes "$SWEEP_EPISODES" --seed 0 --quiet \
-      --out "$out/${case}_vision_cubic.csv" || status=1
+      --out "$out/${case}_vision_cubic.csv" > "$out/${case}_vision_cubic.log" 2>&1 &
+    pids+=($!)
   done
+  for pid in "${pids[@]}"; do wait "$pid" || status=1; done
   tail -n 14 "$out"/case*_vision_cubic.md
   exit "$status"
 elif [ "$part" = eval ]; then

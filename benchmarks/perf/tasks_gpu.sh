@@ -58,7 +58,8 @@
 # PUSH_DATA (results/datasets/push_g0_above), PICK_DATA (results/datasets/pick_place_g0_cubic),
 # PICK_STEPS (18000), TILT_NOISE (0.5), HEATMAP_GRID (the shipped heatmap's),
 # METHODS (all nine rows), POUR_FRANKA (G0,G2,G5), POUR_KUKA (G5,G6), PUSH_FRANKA
-# (G0,G1,G2,G5), PUSH_KUKA (G5,G6).
+# (G0,G1,G2,G5), PUSH_KUKA (G5,G6). Also SWEEP_BATCH (episodes per batch, below) and
+# FLIP_SWEEPS (the `flip` part's state-policy experiments, "heatmap case2").
 set -euo pipefail
 export PYTHONUNBUFFERED=1
 # The parts run several programs side by side on the card, each allocating as it goes.
@@ -78,6 +79,11 @@ POUR_FRANKA=${POUR_FRANKA-G0,G2,G5} POUR_KUKA=${POUR_KUKA-G5,G6}  # empty: skip 
 PICK_DATA=${PICK_DATA:-results/datasets/pick_place_g0_cubic} PICK_STEPS=${PICK_STEPS:-18000}
 TILT_NOISE=${TILT_NOISE:-0.5}
 HEATMAP_GRID=${HEATMAP_GRID:-}
+# SWEEP_BATCH: the sweeps' episodes per compiled batch (empty: the sweep's default, 4,096 on a
+# GPU). A sweep writes its cells batch by batch, so a smaller batch loses less to a machine
+# that goes back mid-run (run C's pour, 2,700 episodes in one batch, wrote nothing in 20 min).
+BATCH_OPT=${SWEEP_BATCH:+--batch $SWEEP_BATCH}
+FLIP_SWEEPS=${FLIP_SWEEPS:-heatmap case2}
 PUSH_FRANKA=${PUSH_FRANKA:-G0,G1,G2,G5} PUSH_KUKA=${PUSH_KUKA:-G5,G6}
 mkdir -p "$work" "$out"
 self=${BASH_SOURCE[0]}
@@ -97,9 +103,12 @@ shipped_pour_bc() {
   [ -d "$work/pour_bc" ] || cp -r results/policies/pour/bc_cubic "$work/pour_bc"
 }
 
-# pour's default network into WORK/pour_default unless it is there (it is not shipped)
+# pour's default network into WORK/pour_default unless it is there: the shipped one
+# (results/policies/pour/diffusion_default_cubic, run C's training), else trained here
+SHIPPED_POUR_DEFAULT=results/policies/pour/diffusion_default_cubic
 train_pour_default() {
   [ -d "$work/pour_default" ] && return 0
+  if [ -d "$SHIPPED_POUR_DEFAULT" ]; then cp -r "$SHIPPED_POUR_DEFAULT" "$work/pour_default"; return 0; fi
   # shellcheck disable=SC2086
   train pour_default --task pour --data "$POUR_DATA" --config default --steps "$STEPS" $COMMON
 }
@@ -108,8 +117,8 @@ pour_opts() {  # the task options of pour policy $1's demonstrations
   if [ "$1" = pour_return ]; then echo "$POUR_OPTS --option return_height=0.09"; else echo "$POUR_OPTS"; fi
 }
 
-# The default network (48 MB exported) is measured and used but not shipped: the repository
-# travels to the device in one call of 64 MiB, and it holds 61 MB already.
+# The `train` part packs the small networks; the default network (43 MB exported) is packed by
+# hand and shipped as pour/diffusion_default_cubic (the tree travels in parts: results/README.md).
 SHIPPED_POURS="pour_small pour_return"
 COMMON="--batch-size $BATCH --learning-rate 1e-3 --checkpoint-every 1000"
 # The pour policy that `pour` runs: POUR_POLICY, else the best on Franka G0 (dp successes in
@@ -145,7 +154,7 @@ every_method() {
     # shellcheck disable=SC2086
     python -m benchmarks.sweep --task "$task" --robot "$arm" --grippers "${on[$arm]}" \
       --methods "$ALL" $opts --checkpoint "$work/$policy" --bc-checkpoint "$work/$bc" \
-      --episodes "$EPISODES" --quiet --out "$out/${task}_${arm}_$suffix.csv" \
+      --episodes "$EPISODES" $BATCH_OPT --quiet --out "$out/${task}_${arm}_$suffix.csv" \
       > "$out/${task}_$arm.log" 2>&1 &
     pids+=($!)
   done
@@ -178,7 +187,7 @@ cubic_sweeps() {
     fi
     # shellcheck disable=SC2086
     python -m benchmarks.sweep $args --option servo=cubic $extra --episodes "$EPISODES" \
-      --seed 0 --quiet --out "$out/${name}_$suffix.csv" > "$out/${suffix}_$name.log" 2>&1 &
+      $BATCH_OPT --seed 0 --quiet --out "$out/${name}_$suffix.csv" > "$out/${suffix}_$name.log" 2>&1 &
     pids+=($!)
   done
   for pid in "${pids[@]}"; do wait "$pid" || status=1; done
@@ -370,13 +379,15 @@ case "$part" in
     # What the cubic default still needs from the state policies (results/README.md, "Next
     # on the GPU"): the heatmap and case 2 with the tilt-noise policy, compared with the
     # shipped hold sweeps, and pour with every method on the Franka with the tilt map on
-    # (pour_default retrained: it is not shipped), beside the sweeps.
+    # (pour_default: the shipped one), beside the sweeps. FLIP_SWEEPS picks the state
+    # policy's experiments (heatmap case2; run C finished the heatmap).
     echo "== the state policies' sweeps for the cubic default $(date +%T)"
     noise_policy=results/policies/pick_place/diffusion_cubic_tilt_noise
     shipped_pour_bc
     status=0
+    # shellcheck disable=SC2086
     cubic_sweeps tilt_noise "--checkpoint $noise_policy --bc-checkpoint \
-results/policies/pick_place/bc_cubic" heatmap case2 > "$out/flip_pick.log" 2>&1 &
+results/policies/pick_place/bc_cubic" $FLIP_SWEEPS > "$out/flip_pick.log" 2>&1 &
     pick=$!
     train_pour_default
     POUR_POLICY=pour_default POUR_KUKA="" bash "$self" pour "$work" "$out" > "$out/pour.log" 2>&1 \

@@ -30,6 +30,7 @@ set -euo pipefail
 part=$1 work=$2 out=$3
 STEPS=${STEPS:-18000} BATCH=${BATCH:-2048} CKPT_EVERY=${CKPT_EVERY:-1000}
 SWEEP_EPISODES=${SWEEP_EPISODES:-100} GRIPPERS=${GRIPPERS:-G0,G1,G2,G3,G4,G5}
+BATCH_OPT=${SWEEP_BATCH:+--batch $SWEEP_BATCH}  # episodes per sweep batch (empty: the sweep's)
 TP_BATCH=${TP_BATCH:-4096} DATA=${DATA:-results/datasets/pick_place_g0_states}
 STATE_POLICY=results/policies/pick_place/diffusion
 DP3_POLICY=${DP3_POLICY:-results/policies/pick_place/dp3}
@@ -70,6 +71,10 @@ elif [ "$part" = cubic ]; then
   DATA=${CUBIC_DATA:-results/datasets/pick_place_g0_cubic}
   noise=${TILT_NOISE:-0.5} ggcnn=${GGCNN:-results/policies/grasp/ggcnn}
   status=0 pids=()
+  for name in dp3_cubic ours_cubic; do  # the shipped ones (run C's trainings) when there
+    shipped=results/policies/pick_place/$name
+    [ -d "$work/$name" ] || [ ! -d "$shipped" ] || cp -r "$shipped" "$work/$name"
+  done
   [ -d "$work/dp3_cubic" ] || { train_dp3 dp3_cubic --tilt-noise-deg "$noise" & pids+=($!); }
   [ -d "$work/ours_cubic" ] || {
     train_dp3 ours_cubic --tilt-noise-deg "$noise" --grasp-map "$ggcnn" & pids+=($!)
@@ -85,7 +90,8 @@ elif [ "$part" = cubic ]; then
 print(reproduce.EXPERIMENTS['${case}_vision'][0])") --option servo=cubic \
       --checkpoint results/policies/pick_place/diffusion_cubic_tilt_noise \
       --bc-checkpoint results/policies/pick_place/bc_cubic --dp3-checkpoint "$work/dp3_cubic" \
-      --ours-checkpoint "$work/ours_cubic" --episodes "$SWEEP_EPISODES" --seed 0 --quiet \
+      --ours-checkpoint "$work/ours_cubic" --episodes "$SWEEP_EPISODES" $BATCH_OPT --seed 0 \
+      --quiet \
       --out "$out/${case}_vision_cubic.csv" > "$out/${case}_vision_cubic.log" 2>&1 &
     pids+=($!)
   done

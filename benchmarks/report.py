@@ -207,13 +207,15 @@ def _grid_tables(group: Sequence[dict], methods: list[str]) -> list[str]:
 def changed_options(csv_path: str | os.PathLike) -> dict:
     """The fields of the task config beside a sweep CSV (its settings JSON) that differ from
     the task's defaults, other than those the tables name (object, platform); {} without
-    a readable settings file."""
+    a readable settings file. A field the file predates held its default then
+    (`envs.tasks.recorded_fields`: an old file's servos were ``hold``)."""
     path = Path(csv_path).with_suffix(".json")
     try:
         settings = json.loads(path.read_text())
-        task, held = settings["task"], settings["task_config"]
-        from envs.tasks import make_config
+        task = settings["task"]
+        from envs.tasks import make_config, recorded_fields
 
+        held = json.loads(json.dumps(recorded_fields(task, settings["task_config"])))
         default = json.loads(json.dumps(dataclasses.asdict(make_config(task))))
     except (OSError, ValueError, KeyError, TypeError):
         return {}

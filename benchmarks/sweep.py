@@ -690,7 +690,7 @@ def _check_existing(spec: Spec) -> None:
             raise ValueError(
                 f"{path} is not a sweep settings file ({err}): use another --out"
             ) from err
-        from envs.tasks import make_config
+        from envs.tasks import recorded_fields
 
         held_backend = json.loads(path.read_text()).get("backend", "jax")
         if held_backend != spec.backend:
@@ -699,9 +699,8 @@ def _check_existing(spec: Spec) -> None:
                 f"not {spec.backend}: use another --out"
             )
         want = json.loads(json.dumps(spec.settings()["task_config"]))
-        # A field added after the file was written held its default for those cells.
-        default = json.loads(json.dumps(dataclasses.asdict(make_config(spec.task))))
-        held = {**{f: default[f] for f in set(default) - set(held)}, **held}
+        # A field added after the file was written held its default then for those cells.
+        held = json.loads(json.dumps(recorded_fields(spec.task, held)))
         for field in sorted(set(held) | set(want)):
             if held.get(field) != want.get(field):
                 raise ValueError(

@@ -11,14 +11,16 @@ as a real position-controlled arm does.
 
 How the joint servos reach each new target is `ControllerConfig.servo` (`SERVOS`):
 
-- ``hold``: the position servos get the new joint targets at the control tick and hold them
-  for the whole control period (a step in the reference at 10 Hz);
-- ``cubic``: the reference moves from the previous target to the new one along a cubic
+- ``cubic`` (the default): the reference moves from the previous target to the new one along a cubic
   Hermite segment per control period, evaluated at every physics substep, with velocity
   continuous across ticks and fed forward to the servos (`servo_segment`, `servo_ctrl`), as
   a real arm's joint interpolator does between the ticks of a slower command stream. A step
   in the reference of a stiff servo is an impulse of joint acceleration; spread over the
   period it is not, so a grasped object feels no jolt at the tick.
+- ``hold``: the position servos get the new joint targets at the control tick and hold them
+  for the whole control period (a step in the reference at 10 Hz). It was the only
+  controller, and the default, until the Kuka's pour showed its jolts; the results measured
+  with it say so (`envs.tasks.FORMER_DEFAULTS`).
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ class ControllerConfig:
     max_pos_error: float = 0.08
     max_rot_error: float = 0.4
     limit_margin: float = 0.02
-    servo: str = "hold"
+    servo: str = "cubic"
 
     def __post_init__(self):
         check_servo(self.servo)

@@ -117,11 +117,17 @@ def test_task_options_off_their_defaults_are_named(tmp_path):
 
     csv_path = tmp_path / "sweep.csv"
     assert report.changed_options(csv_path) == {}  # no settings file
-    config = dataclasses.asdict(make_config("pick_place", servo="cubic", platform_h=0.22))
+    config = dataclasses.asdict(make_config("pick_place", servo="hold", platform_h=0.22))
     settings = {"task": "pick_place", "robot": "franka", "task_config": config}
     csv_path.with_suffix(".json").write_text(json.dumps(settings))
     options = report.changed_options(csv_path)
-    assert options == {"servo": "cubic"}  # the platform is in the table's title
+    assert options == {"servo": "hold"}  # the platform is in the table's title
     md = report.markdown([row("dp", "G0", 0.1034, 0.08, 9)], options)
-    assert "Task options other than the defaults: servo='cubic'." in md
+    assert "Task options other than the defaults: servo='hold'." in md
+    del config["servo"]  # a file from before the servo option: its servos were hold
+    csv_path.with_suffix(".json").write_text(json.dumps(settings))
+    assert report.changed_options(csv_path) == {"servo": "hold"}
+    config["servo"] = "cubic"
+    csv_path.with_suffix(".json").write_text(json.dumps(settings))
+    assert report.changed_options(csv_path) == {}
     assert "Task options" not in report.markdown([row("dp", "G0", 0.1034, 0.08, 9)])

@@ -74,12 +74,32 @@ def test_feed_forward_is_the_position_actuator_law():
     np.testing.assert_allclose(d.actuator_force[act], want, rtol=1e-5, atol=1e-4)
 
 
-def test_servo_is_checked_and_hold_is_the_default():
+def test_servo_is_checked_and_cubic_is_the_default():
     assert SERVOS == ("hold", "cubic")
-    assert envs.load("push").controller_config.servo == "hold"
-    assert envs.load("pour", servo="cubic").controller_config == ControllerConfig(servo="cubic")
+    assert ControllerConfig().servo == "cubic"
+    for task in ("pick_place", "push", "pour"):
+        assert make_config(task).servo == "cubic", task
+    assert envs.load("push").controller_config.servo == "cubic"
+    assert envs.load("pour", servo="hold").controller_config == ControllerConfig(servo="hold")
     with pytest.raises(ValueError, match="servo='linear' is unknown: allowed hold, cubic"):
         make_config("pick_place", servo="linear")
+
+
+def test_a_record_without_servos_was_made_with_hold():
+    """Records written before the servo option (sweep settings, dataset metas) lack the
+    field: they were made with ``hold``, the default then, not today's ``cubic``; a field
+    added later without a former default takes today's."""
+    import dataclasses
+
+    from envs.tasks import FORMER_DEFAULTS, config_from_json, recorded_fields
+
+    assert FORMER_DEFAULTS == {"servo": "hold"}
+    old = dataclasses.asdict(make_config("push"))
+    del old["servo"], old["pad_contact"]
+    assert recorded_fields("push", old)["servo"] == "hold"
+    assert recorded_fields("push", old)["pad_contact"] == make_config("push").pad_contact
+    assert config_from_json("push", old) == make_config("push", servo="hold")
+    assert config_from_json("push", {**old, "servo": "cubic"}) == make_config("push")
 
 
 @pytest.fixture(scope="module")

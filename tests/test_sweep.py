@@ -146,9 +146,20 @@ def test_other_settings_on_an_existing_output_are_refused(smoke, capsys):
     assert run_main(["--config", "smoke", "--out", smoke, "--pad-contact", "edge"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "pad_contact='box', not 'edge'" in err
-    assert run_main(["--config", "smoke", "--out", smoke, "--option", "servo=cubic"]) == 2
+    assert run_main(["--config", "smoke", "--out", smoke, "--option", "servo=hold"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "servo='hold', not 'cubic'" in err
+    assert err.count("\n") == 1 and "servo='cubic', not 'hold'" in err
+    # A settings file from before the servo option: its cells ran with the hold servos.
+    settings_file = sweep.settings_path(smoke)
+    original = settings_file.read_text()
+    del settings["task_config"]["servo"]
+    settings_file.write_text(json.dumps(settings))
+    try:
+        assert run_main(["--config", "smoke", "--out", smoke]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "servo='hold', not 'cubic'" in err
+    finally:
+        settings_file.write_text(original)
     assert smoke.read_bytes() == before
 
 

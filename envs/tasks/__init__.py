@@ -11,6 +11,7 @@ Keyword options override fields of the task's `default_config()`.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from types import ModuleType
 
@@ -59,9 +60,27 @@ def make_config(task: str, config=None, **overrides):
     return config.replace(**overrides) if overrides else config
 
 
+# Fields whose default changed: a record written before the field existed (so without it)
+# was made with the value here, not today's default. The joint servos were ``hold`` until
+# ``cubic`` became the default; every record since names its servos.
+FORMER_DEFAULTS = {"servo": "hold"}
+
+
+def recorded_fields(task: str, fields: dict) -> dict:
+    """``fields`` of a JSON record of ``task``'s config with the fields it lacks filled in:
+    `FORMER_DEFAULTS` where they name the field, else today's default (a field added later
+    held its default then). Unknown fields are left for `make_config` to refuse."""
+    default = dataclasses.asdict(default_config(task))
+    missing = set(default) - set(fields)
+    filled = {f: FORMER_DEFAULTS.get(f, default[f]) for f in missing}
+    return {**filled, **fields}
+
+
 def config_from_json(task: str, fields: dict):
     """The config of ``task`` that a JSON record holds (``dataclasses.asdict`` of one, as a
-    dataset's ``meta.json`` keeps it: lists become tuples); bad fields are a ValueError."""
+    dataset's ``meta.json`` keeps it: lists become tuples; missing fields as
+    `recorded_fields`); bad fields are a ValueError."""
+    fields = recorded_fields(task, fields)
     return make_config(
         task, **{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
     )
@@ -84,6 +103,7 @@ def load(
 
 __all__ = [
     "ALL_TASKS",
+    "FORMER_DEFAULTS",
     "OUTCOMES",
     "Task",
     "config_fields",
@@ -91,5 +111,6 @@ __all__ = [
     "load",
     "make_config",
     "outcomes",
+    "recorded_fields",
     "task_class",
 ]

@@ -58,8 +58,8 @@ class PickPlaceConfig:
         joints); see `envs.tasks.base.START_POSES`.
       pad_contact: "box" (the pads themselves meet the table and platform) or "edge" (a
         capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
-      servo: how the joint servos reach each control tick's targets: "hold" or "cubic"
-        (`envs.controller.SERVOS`).
+      servo: how the joint servos reach each control tick's targets: "cubic" (the default)
+        or "hold" (the default until the cubic servos; `envs.controller.SERVOS`).
     """
 
     object: str = "block"
@@ -72,7 +72,7 @@ class PickPlaceConfig:
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
     start_pose: str = "tcp"
     pad_contact: str = "box"
-    servo: str = "hold"
+    servo: str = "cubic"
 
     def __post_init__(self):
         as_tuple(self, "object_xy", "platform_xy")

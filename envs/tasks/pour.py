@@ -72,8 +72,8 @@ class PourConfig:
         joints); see `envs.tasks.base.START_POSES`.
       pad_contact: "box" (the pads themselves meet the table and platform) or "edge" (a
         capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
-      servo: how the joint servos reach each control tick's targets: "hold" or "cubic"
-        (`envs.controller.SERVOS`).
+      servo: how the joint servos reach each control tick's targets: "cubic" (the default)
+        or "hold" (the default until the cubic servos; `envs.controller.SERVOS`).
     """
 
     platform_h: float = 0.09
@@ -88,7 +88,7 @@ class PourConfig:
     return_height: float = CARRY_HEIGHT
     start_pose: str = "tcp"
     pad_contact: str = "box"
-    servo: str = "hold"
+    servo: str = "cubic"
 
     def __post_init__(self):
         as_tuple(self, "object_xy", "cup_xy")

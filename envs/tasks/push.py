@@ -69,8 +69,8 @@ class PushConfig:
         table, jaws open: the expert descends and grasps first); see the module docstring.
       pad_contact: "box" (the pads themselves meet the table) or "edge" (a
         capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
-      servo: how the joint servos reach each control tick's targets: "hold" or "cubic"
-        (`envs.controller.SERVOS`).
+      servo: how the joint servos reach each control tick's targets: "cubic" (the default)
+        or "hold" (the default until the cubic servos; `envs.controller.SERVOS`).
     """
 
     object: str = "block"
@@ -83,7 +83,7 @@ class PushConfig:
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
     start_pose: str = "grasped"
     pad_contact: str = "box"
-    servo: str = "hold"
+    servo: str = "cubic"
 
     def __post_init__(self):
         as_tuple(self, "object_xy")

@@ -301,11 +301,16 @@ def test_the_shipped_heatmap_keeps_its_gripper_names_and_resumes(tmp_path):
 
     from benchmarks import reproduce
     from benchmarks.sweep import _parser, build_spec, cell_key, cells_of
+    from envs.tasks import recorded_fields
 
     shipped = REPO / "results" / "sweeps" / "heatmap.csv"
     for path in (shipped, sweep.settings_path(shipped)):
         shutil.copy(path, tmp_path / path.name)
     argv = reproduce.commands("heatmap", 100, 0, tmp_path)[0][1:]
+    # The servos the shipped heatmap ran with (a record from before the option reads as hold).
+    recorded = json.loads(sweep.settings_path(shipped).read_text())["task_config"]
+    servo = recorded_fields("pick_place", recorded)["servo"]
+    argv += ["--option", f"servo={servo}"]
     spec = build_spec(_parser().parse_args(argv))  # resumes: the settings and cells agree
     rows = report.read_rows(tmp_path / "heatmap.csv")
     assert len(rows) == len(spec.grippers) * len(spec.methods) == 160

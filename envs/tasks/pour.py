@@ -72,8 +72,8 @@ class PourConfig:
         joints); see `envs.tasks.base.START_POSES`.
       pad_contact: "box" (the pads themselves meet the table and platform) or "edge" (a
         capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
-      servo: how the joint servos reach each control tick's targets: "hold" or "cubic"
-        (`envs.controller.SERVOS`).
+      servo: how the joint servos reach each control tick's targets: "cubic" (the default)
+        or "hold" (the default until the cubic servos; `envs.controller.SERVOS`).
       tilt_map: whether the adapting methods map the tool's tilt between grippers by the
         paper's eq. 2 (`dpadapt_jax.adaptation.observe_angle` / `adapt_angle`; where the
         TCP offsets differ). Off, they adapt the flange height and the opening alone, and
@@ -94,7 +94,7 @@ class PourConfig:
     return_height: float = CARRY_HEIGHT
     start_pose: str = "tcp"
     pad_contact: str = "box"
-    servo: str = "hold"
+    servo: str = "cubic"
     tilt_map: bool = True
 
     def __post_init__(self):

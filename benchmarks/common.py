@@ -16,6 +16,22 @@ import tempfile
 from pathlib import Path
 
 EXIT_BAD_INPUT = 2
+POLICY_ROOT = Path("results") / "policies"
+# The shipped policy that each policy kind of a task runs when no flag names one
+# (`shipped_policy`): those trained on demonstrations with today's task defaults (cubic
+# servos; pour's pot sideways). The earlier ones stay beside them as the policies of the
+# `hold`-servo records (pick_place/{diffusion,bc,dp3,ours}, pour/{diffusion,bc};
+# results/README.md says which record ran which). Push's grasped-start policies were trained on
+# `hold` demonstrations and are the default still: they push alike with cubic servos.
+DEFAULT_POLICIES = {
+    "pick_place": {
+        "diffusion": "diffusion_cubic_tilt_noise",
+        "bc": "bc_cubic",
+        "dp3": "dp3_cubic",
+        "ours": "ours_cubic",
+    },
+    "pour": {"diffusion": "diffusion_default_cubic", "bc": "bc_cubic"},
+}
 # Seeds are PRNGKey seeds: two seeds that agree mod 2^32 would give the same keys, so every
 # command takes [0, MAX_SEED]; episode counts stay below MAX_EPISODES.
 MAX_SEED = 2**31 - 1
@@ -257,3 +273,9 @@ def check_backend_flag(backend: str) -> None:
             '--backend warp needs the warp-lang package: pip install -e ".[warp]" '
             "(warp-lang 1.18.0, the mujoco-mjx[warp] pin)"
         )
+
+
+def shipped_policy(task: str, policy: str = "diffusion") -> Path:
+    """The shipped checkpoint that policy kind ``policy`` ("diffusion", "bc", "dp3", "ours")
+    of ``task`` runs by default: `DEFAULT_POLICIES`, else ``results/policies/TASK/POLICY``."""
+    return POLICY_ROOT / task / DEFAULT_POLICIES.get(task, {}).get(policy, policy)

@@ -83,9 +83,43 @@ EXPERIMENTS = {  # name -> (sweep arguments, trajectory figure arguments or None
 }
 
 
+# The experiments whose runs with today's task defaults (cubic servos; pour's pot sideways)
+# are not yet shipped: their commands add the earlier defaults and the policies trained on
+# those demonstrations (sweep arguments, figure arguments), so that each still reproduces its
+# shipped record (results/README.md, "The cubic default"). EXPERIMENTS holds the arguments
+# with today's defaults.
+_HOLD_PICK = (
+    "--option servo=hold --checkpoint results/policies/pick_place/diffusion "
+    "--bc-checkpoint results/policies/pick_place/bc"
+)
+_HOLD_VISION = (
+    f"{_HOLD_PICK} --dp3-checkpoint results/policies/pick_place/dp3 "
+    "--ours-checkpoint results/policies/pick_place/ours"
+)
+_HOLD_POUR = "--option servo=hold --option object_yaw=0"
+_HOLD_POUR_RUNS = (
+    f"{_HOLD_POUR} --checkpoint results/policies/pour/diffusion "
+    "--bc-checkpoint results/policies/pour/bc",
+    f"{_HOLD_POUR} --policy results/policies/pour/diffusion",
+)
+HOLD = {
+    "case2": (_HOLD_PICK, None),
+    "case1_vision": (_HOLD_VISION, None),
+    "case2_vision": (_HOLD_VISION, None),
+    "case3_vision": (_HOLD_VISION, None),
+    "pour_franka": _HOLD_POUR_RUNS,
+    "pour_kuka": _HOLD_POUR_RUNS,
+}
+
+
 def commands(name: str, episodes: int, seed: int, out_dir: Path) -> list[list[str]]:
-    """The argument lists of ``name``: its sweep, then its figure (if any)."""
+    """The argument lists of ``name``: its sweep, then its figure (if any), with `HOLD`'s
+    arguments where it names the experiment."""
     sweep, figure = EXPERIMENTS[name]
+    if name in HOLD:
+        sweep_pins, figure_pins = HOLD[name]
+        sweep = f"{sweep} {sweep_pins}"
+        figure = f"{figure} {figure_pins}" if figure else None
     out = [
         [
             "benchmarks.sweep",

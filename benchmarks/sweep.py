@@ -54,10 +54,10 @@ from benchmarks.common import (
     parse_policy_args,
     parse_task_options,
     policy_label,
+    shipped_policy,
 )
 from dpadapt_jax.files import write_json
 
-POLICY_ROOT = Path("results") / "policies"
 DEFAULT_OUT = Path("out") / "sweep.csv"
 DEFAULTS = dict(  # the no-argument sweep: <= 5 minutes on 2 CPU cores
     task="pick_place",
@@ -215,16 +215,12 @@ def _parser() -> argparse.ArgumentParser:
         help="episodes per compiled call (default 64 CPU, 4096 GPU; on CPU keep it under about "
         "180: the README's performance notes say why)",
     )
+    shipped = "default: the task's shipped one, benchmarks.common.DEFAULT_POLICIES"
+    p.add_argument("--checkpoint", help=f"diffusion policy ({shipped})")
+    p.add_argument("--bc-checkpoint", help=f"BC policy ({shipped})")
+    p.add_argument("--dp3-checkpoint", help=f"point-cloud diffusion policy ({shipped})")
     p.add_argument(
-        "--checkpoint", help="diffusion policy (default results/policies/TASK/diffusion)"
-    )
-    p.add_argument("--bc-checkpoint", help="BC policy (default results/policies/TASK/bc)")
-    p.add_argument(
-        "--dp3-checkpoint", help="point-cloud diffusion policy (default results/policies/TASK/dp3)"
-    )
-    p.add_argument(
-        "--ours-checkpoint",
-        help="point-cloud policy with the grasp map G*prob (default results/policies/TASK/ours)",
+        "--ours-checkpoint", help=f"point-cloud policy with the grasp map G*prob ({shipped})"
     )
     p.add_argument(
         "--policy",
@@ -343,7 +339,7 @@ def _checkpoint_path(args: argparse.Namespace, task: str, policy: str) -> Path:
     from dpadapt_jax import methods as me
 
     flag = me.POLICIES[policy].flag
-    return Path(getattr(args, flag.lstrip("-").replace("-", "_")) or POLICY_ROOT / task / policy)
+    return Path(getattr(args, flag.lstrip("-").replace("-", "_")) or shipped_policy(task, policy))
 
 
 def _all_methods(args: argparse.Namespace, task: str) -> list[str]:

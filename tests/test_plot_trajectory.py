@@ -221,4 +221,5 @@ def test_pour_with_the_pot_sideways_plots_the_tilt_about_x():
 
 def test_default_paths_follow_task_and_gripper():
     assert pt.DEFAULT_OUT.format(task="pour", gripper="G3") == "out/trajectory_pour_G3.png"
-    assert pt.DEFAULT_POLICY.format(task="pour") == "results/policies/pour/diffusion"
+    args = pt._parser().parse_args(["--task", "pour"])
+    assert pt.validate(args)["policy"] == Path("results/policies/pour/diffusion_default_cubic")

@@ -93,13 +93,18 @@ def test_a_record_without_servos_was_made_with_hold():
 
     from envs.tasks import FORMER_DEFAULTS, config_from_json, recorded_fields
 
-    assert FORMER_DEFAULTS == {"servo": "hold"}
+    assert FORMER_DEFAULTS == {"servo": "hold", "object_yaw": 0.0}
     old = dataclasses.asdict(make_config("push"))
     del old["servo"], old["pad_contact"]
     assert recorded_fields("push", old)["servo"] == "hold"
     assert recorded_fields("push", old)["pad_contact"] == make_config("push").pad_contact
     assert config_from_json("push", old) == make_config("push", servo="hold")
     assert config_from_json("push", {**old, "servo": "cubic"}) == make_config("push")
+    # pour's spout: a record without object_yaw poured along +x
+    old_pour = dataclasses.asdict(make_config("pour"))
+    del old_pour["object_yaw"], old_pour["servo"]
+    assert config_from_json("pour", old_pour) == make_config("pour", servo="hold", object_yaw=0.0)
+    assert make_config("pour").object_yaw == pytest.approx(math.pi / 2)
 
 
 @pytest.fixture(scope="module")

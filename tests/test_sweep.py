@@ -296,31 +296,18 @@ def test_a_fine_grid_names_every_point_and_refuses_points_that_would_merge(tmp_p
     assert not list(tmp_path.iterdir())
 
 
-def test_the_shipped_heatmap_keeps_its_gripper_names_and_resumes(tmp_path):
-    import shutil
-
+def _shipped_experiments() -> list[str]:
     from benchmarks import reproduce
-    from benchmarks.sweep import _parser, build_spec, cell_key, cells_of
-    from envs.tasks import recorded_fields
 
-    shipped = REPO / "results" / "sweeps" / "heatmap.csv"
-    for path in (shipped, sweep.settings_path(shipped)):
-        shutil.copy(path, tmp_path / path.name)
-    argv = reproduce.commands("heatmap", 100, 0, tmp_path)[0][1:]
-    # The servos the shipped heatmap ran with (a record from before the option reads as hold).
-    recorded = json.loads(sweep.settings_path(shipped).read_text())["task_config"]
-    servo = recorded_fields("pick_place", recorded)["servo"]
-    argv += ["--option", f"servo={servo}"]
-    spec = build_spec(_parser().parse_args(argv))  # resumes: the settings and cells agree
-    rows = report.read_rows(tmp_path / "heatmap.csv")
-    assert len(rows) == len(spec.grippers) * len(spec.methods) == 160
-    assert {report.row_key(r) for r in rows} == {cell_key(spec, c) for c in cells_of(spec)}
+    return [n for n in reproduce.EXPERIMENTS if (REPO / "results" / "sweeps" / f"{n}.csv").exists()]
 
 
-@pytest.mark.parametrize("name", ["case1_vision", "case2_vision", "case3_vision"])
-def test_the_shipped_table_i_sweeps_are_their_reproduction_commands(name, tmp_path):
-    """Every paper row of Table I's shipped sweeps is a cell of `benchmarks.reproduce`'s command
-    for it, and the command resumes the shipped file (the settings agree)."""
+@pytest.mark.parametrize("name", _shipped_experiments())
+def test_every_shipped_experiment_is_its_reproduction_command(name, tmp_path):
+    """Each shipped experiment's sweep is `benchmarks.reproduce`'s command for it, whole: the
+    command resumes the shipped file (settings, policies, episodes and seed agree) and has no
+    cell left to run. So the servos, the pot's yaw and the policies a record names are the ones
+    its command runs (today's defaults, or `reproduce.HOLD`'s)."""
     import shutil
 
     from benchmarks import reproduce
@@ -332,4 +319,14 @@ def test_the_shipped_table_i_sweeps_are_their_reproduction_commands(name, tmp_pa
     spec = build_spec(_parser().parse_args(reproduce.commands(name, 100, 0, tmp_path)[0][1:]))
     rows = report.read_rows(tmp_path / f"{name}.csv")
     assert {report.row_key(r) for r in rows} == {cell_key(spec, c) for c in cells_of(spec)}
-    assert {r["method"] for r in rows} == set(reproduce.TABLE_I.split(","))
+    if name.endswith("_vision"):
+        assert {r["method"] for r in rows} == set(reproduce.TABLE_I.split(","))
+    if name == "heatmap":  # the grid's 40 grippers keep their names
+        assert len(rows) == len(spec.grippers) * len(spec.methods) == 160
+
+
+def test_the_shipped_experiments_cover_the_paper():
+    assert set(_shipped_experiments()) == set(
+        "case1 case2 case3 case1_vision case2_vision case3_vision push_franka push_kuka "
+        "pour_franka pour_kuka heatmap".split()
+    )

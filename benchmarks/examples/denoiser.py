@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from benchmarks.common import shipped_policy
 from dpadapt_jax import checkpoint as ckpt
 from dpadapt_jax import interface
 from dpadapt_jax.policy import make_model
@@ -23,7 +24,7 @@ from dpadapt_jax.policy import make_model
 
 def factory(task: str, checkpoint: str | None = None) -> interface.PolicyBundle:
     """The state diffusion policy of ``checkpoint`` (default the shipped one of ``task``)."""
-    path = Path(checkpoint) if checkpoint else Path("results") / "policies" / task / "diffusion"
+    path = Path(checkpoint) if checkpoint else shipped_policy(task)
     config, params, normalizer = ckpt.load_policy(path)
     if config.kind != "diffusion" or config.vision is not None:
         raise ValueError(f"checkpoint={str(path)!r} is not a state diffusion policy")

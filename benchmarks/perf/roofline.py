@@ -39,7 +39,7 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks.common import OneLineParser, check_output_file
+from benchmarks.common import OneLineParser, check_output_file, shipped_policy
 from benchmarks.perf.timing import time_compiled
 from dpadapt_jax.files import write_json
 
@@ -235,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = OneLineParser(prog="benchmarks.perf.roofline", description=__doc__.splitlines()[0])
     p.add_argument("--task", default="pick_place", help=", ".join(TASKS))
-    p.add_argument("--policy", default=None, help="default results/policies/TASK/diffusion")
+    p.add_argument("--policy", default=None, help="default: the task's shipped one")
     p.add_argument("--batch", type=int, default=256, help="batch of the compiled calls")
     p.add_argument("--pad-contact", default="box", help=", ".join(PAD_CONTACTS))
     p.add_argument(
@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
             check_range("--rate-size", args.rate_size, 0, 32_768, integer=True)
     except ValueError as err:
         p.error(str(err))
-    policy = Path(args.policy or f"results/policies/{args.task}/diffusion")
+    policy = Path(args.policy or shipped_policy(args.task))
     if not policy.is_dir():
         p.error(f"--policy {str(policy)!r} does not exist")
     out = Path(args.out)

@@ -102,6 +102,7 @@ from benchmarks.common import (
     check_output_file,
     fail,
     git_sha,
+    shipped_policy,
 )
 from benchmarks.perf.timing import time_compiled
 from dpadapt_jax.files import write_json
@@ -330,7 +331,7 @@ def _policy_source(task: str, policy: str | None) -> tuple[Path | None, Path | N
             raise ValueError(f"--policy {policy!r} holds no checkpoint")
         candidates = [path]
     else:
-        candidates = [REPO / "results" / "policies" / task / "diffusion"]
+        candidates = [REPO / shipped_policy(task)]
     for path in candidates:
         if latest_step(path) is not None:
             stored = read_meta(path)["policy_config"]

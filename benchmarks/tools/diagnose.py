@@ -7,7 +7,8 @@
 Runs the first ``--episodes`` episodes of a sweep cell (the sweep's keys,
 ``episode_keys(seed, 0, N)``: episode i here is episode i of the sweep's cell) with one
 diffusion method (a state row such as ``dp_ap``, or a point-cloud row: ``dp3``, ``dp3_ap``,
-``ours_wo_ap``, ``ours``, whose policy defaults to ``results/policies/TASK/dp3`` or ``ours``),
+``ours_wo_ap``, ``ours``; the policy defaults to the task's shipped one of that kind,
+`benchmarks.common.DEFAULT_POLICIES`),
 recording every control step, and reports per episode:
 
 - ``outcome`` and ``steps`` (the deciding step, as in the sweep);
@@ -89,7 +90,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def validate(args: argparse.Namespace) -> dict:
     """Checks every argument without compiling or writing anything; returns the plan."""
-    from benchmarks.sweep import POLICY_ROOT, task_options
+    from benchmarks.common import shipped_policy
+    from benchmarks.sweep import task_options
     from benchmarks.tools.plot_trajectory import check_policy, parse_methods
     from dpadapt_jax.methods import METHODS
     from envs.checks import check_range
@@ -128,7 +130,7 @@ def validate(args: argparse.Namespace) -> dict:
         if npz.suffix.lower() != ".npz":
             raise ValueError(f"--npz {str(npz)!r} must end with .npz")
         check_output_file("--npz", npz)
-    policy = Path(args.policy or POLICY_ROOT / args.task / kind)
+    policy = Path(args.policy or shipped_policy(args.task, kind))
     meta, loaded = check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup, kind)
     if args.mask_arm:
         policy_config = loaded[0]

@@ -6,7 +6,8 @@
         [--option KEY=VALUE ...] [--out PNG] [--video MP4]
 
 The paper's push and pour figures: ONE episode (key ``episode_keys(seed, episode)``) of the
-exported diffusion policy in ``--policy`` (default ``results/policies/{task}/diffusion``) on
+exported diffusion policy in ``--policy`` (default the task's shipped one,
+`benchmarks.common.shipped_policy`) on
 one gripper, run once per method in one batch that gives every method the same key, so the
 initial state (and the DDIM noise) is identical and only the method differs. Only the
 diffusion methods of `dpadapt_jax.methods.DIFFUSION_METHODS` are allowed (``bc`` needs the BC
@@ -81,11 +82,11 @@ from benchmarks.common import (
     check_output_file,
     check_scene,
     parse_task_options,
+    shipped_policy,
 )
 from benchmarks.common import fail as _fail
 
 PROG = "benchmarks.tools.plot_trajectory"
-DEFAULT_POLICY = "results/policies/{task}/diffusion"
 DEFAULT_OUT = "out/trajectory_{task}_{gripper}.png"
 HEIGHTS = ("tcp", "fingertip", "flange")
 TILT_AXES = ("x", "y")
@@ -121,7 +122,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--methods", default="dp,dp_ap", help="comma list of diffusion methods (default dp,dp_ap)"
     )
-    parser.add_argument("--policy", default=None, help=f"exported policy ({DEFAULT_POLICY})")
+    parser.add_argument(
+        "--policy", default=None, help="exported policy (default: the task's shipped one)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--episode", type=int, default=0, help="episode index (default 0)")
     parser.add_argument(
@@ -222,7 +225,7 @@ def validate(args: argparse.Namespace) -> dict:
         check_output_file("--video", video)
         check_output_file("--video", strip_path(video))
 
-    policy = Path(args.policy or DEFAULT_POLICY.format(task=args.task))
+    policy = Path(args.policy or shipped_policy(args.task))
     meta, loaded = check_policy(policy, args.task, ALL_TASKS[args.task][1].has_cup)
     backend = choose_gl_backend() if video is not None else None
     return {

@@ -61,9 +61,10 @@ def make_config(task: str, config=None, **overrides):
 
 
 # Fields whose default changed: a record written before the field existed (so without it)
-# was made with the value here, not today's default. The joint servos were ``hold`` until
-# ``cubic`` became the default; every record since names its servos.
-FORMER_DEFAULTS = {"servo": "hold"}
+# was made with the value here, not today's default. The joint servos were ``hold`` and
+# pour's spout pointed along +x (``object_yaw`` 0) until ``cubic`` and the sideways pot
+# became the defaults; every record since names both.
+FORMER_DEFAULTS = {"servo": "hold", "object_yaw": 0.0}
 
 
 def recorded_fields(task: str, fields: dict) -> dict:

@@ -60,9 +60,10 @@ class PourConfig:
       cup_xy: cup centre (m).
       position_noise: half-range of the uniform teapot offset on the platform (m).
       yaw_noise: half-range of the uniform teapot yaw (rad).
-      object_yaw: nominal teapot yaw (rad): 0 points the spout along +x, away from the
-        robot; pi/2 along +y, sideways towards the cup (a pour the Kuka's wrist can reach,
-        `results/README.md`).
+      object_yaw: nominal teapot yaw (rad): pi/2 (the default) points the spout along +y,
+        sideways towards the cup, a pour the Kuka's wrist can reach; 0 along +x, away from
+        the robot, the default until the cubic servos, where the Kuka's tilt runs joint 6
+        into its limit (`results/README.md`).
       pour_angle: tilt (rad) past which the teapot pours (or spills).
       max_steps: episode length limit (control steps, 10 Hz).
       collision_force: gripper-vs-table/platform force that counts as a collision (N).
@@ -87,7 +88,7 @@ class PourConfig:
     cup_xy: tuple[float, float] = SceneOptions.cup_xy
     position_noise: float = 0.01
     yaw_noise: float = math.radians(10.0)
-    object_yaw: float = 0.0
+    object_yaw: float = math.pi / 2
     pour_angle: float = math.radians(45.0)
     max_steps: int = 140
     collision_force: float = oc.DEFAULT_COLLISION_FORCE

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from benchmarks.common import shipped_policy
 from benchmarks.tools import diagnose
 from envs.tasks.base import ACT_WIDTH, OBS_FLANGE_POS, OBS_OBJECT_POS, OBS_SIZE
 
@@ -110,7 +111,7 @@ def test_point_cloud_rows_take_their_policy_and_mask_arm_only_changes_the_clouds
     hands the rollout that policy with the arm's links out of its clouds, nothing else."""
     args = diagnose._parser().parse_args(["--method", "dp3_ap", "--gripper", "G5"])
     plain = diagnose.validate(args)
-    assert plain["policy"].as_posix() == "results/policies/pick_place/dp3"
+    assert plain["policy"] == shipped_policy("pick_place", "dp3")
     assert plain["loaded"][0].vision.mask_arm is False
     args.mask_arm = True
     masked = diagnose.validate(args)["loaded"][0]

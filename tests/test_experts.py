@@ -167,8 +167,8 @@ def test_push_and_pour_configs_validate():
 def test_the_pot_turns_by_object_yaw():
     """``object_yaw`` turns the sampled pot about z, the noise around it unchanged."""
     key = jax.random.PRNGKey(3)
-    plain = envs.load("pour")
-    turned = envs.load("pour", object_yaw=math.pi / 2)
+    plain = envs.load("pour", object_yaw=0.0)
+    turned = envs.load("pour")  # the default: the spout sideways
     (p0, y0), (p1, y1) = plain.sample_object(key), turned.sample_object(key)
     np.testing.assert_allclose(p0, p1)
     assert float(y1 - y0) == pytest.approx(math.pi / 2, abs=1e-6)

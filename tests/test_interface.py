@@ -18,6 +18,7 @@ import pytest
 from conftest import run_main
 
 from benchmarks import report
+from benchmarks.common import shipped_policy
 from benchmarks.examples import denoiser, linear
 from dpadapt_jax import adaptation as ad
 from dpadapt_jax import constrained, interface, safety
@@ -29,7 +30,7 @@ from envs.grippers import get_gripper
 from envs.tasks.layout import ObsLayout
 
 REPO = Path(__file__).resolve().parents[1]
-STATE_POLICY = REPO / "results" / "policies" / "pick_place" / "diffusion"
+STATE_POLICY = REPO / shipped_policy("pick_place")  # the one the sweep runs by default
 LAYOUT = ObsLayout.for_task()
 
 

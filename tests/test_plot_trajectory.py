@@ -214,9 +214,9 @@ def test_no_gl_exits_2_naming_mujoco_gl_before_the_episode(policy, tmp_path, cap
 
 
 def test_pour_with_the_pot_sideways_plots_the_tilt_about_x():
-    args = pt._parser().parse_args(["--task", "pour", "--option", "object_yaw=1.5708"])
-    assert pt.validate(args)["tilt_axis"] == "x"
-    assert pt.validate(pt._parser().parse_args(["--task", "pour"]))["tilt_axis"] == "y"
+    assert pt.validate(pt._parser().parse_args(["--task", "pour"]))["tilt_axis"] == "x"
+    args = pt._parser().parse_args(["--task", "pour", "--option", "object_yaw=0"])
+    assert pt.validate(args)["tilt_axis"] == "y"  # the spout along +x: the tilt is about y
 
 
 def test_default_paths_follow_task_and_gripper():

@@ -9,9 +9,10 @@ from pathlib import Path
 from conftest import run_main
 
 from benchmarks import export_dp, import_dp, report
+from benchmarks.common import shipped_policy
 
 REPO = Path(__file__).resolve().parents[1]
-SHIPPED = REPO / "results" / "policies" / "pick_place" / "diffusion"
+SHIPPED = REPO / shipped_policy("pick_place")  # the smoke sweep's default policy
 
 
 def rows(path):

@@ -103,6 +103,7 @@ def test_record_has_every_measure(record):
     assert record["case1_sweep_wall_s"] is None and record["case1_sweep_error"] is None
     assert "loop env-st/s" in tp.table(record)
     assert record["pad_contact"] == "box"
+    assert record["servo"] == "cubic"
 
 
 @pytest.mark.parametrize(
@@ -126,6 +127,19 @@ def test_merge_refuses_another_scene_or_backend(
     assert err.value.code == 2
     assert message in capsys.readouterr().err
     assert out.read_bytes() == before and sorted(tmp_path.iterdir()) == [out]
+
+
+def test_merge_refuses_a_record_of_other_servos(record, tmp_path, capsys):
+    """A record without the servo field ran the `hold` servos, the default of its time."""
+    old = {k: v for k, v in record.items() if k != "servo"}
+    out = tmp_path / "perf.json"
+    out.write_text(json.dumps(old))
+    before = out.read_bytes()
+    with pytest.raises(SystemExit) as err:
+        tp.main(["--parts", "physics", "--out", str(out), "--merge"])
+    assert err.value.code == 2
+    assert "the 'hold' joint servos, this run uses 'cubic'" in capsys.readouterr().err
+    assert out.read_bytes() == before
 
 
 def test_the_case1_sweep_takes_the_backend():

@@ -243,6 +243,8 @@ case "$part" in
   pour)
     pour=$(best_pour)
     echo "== pour with $pour $(date +%T)"
+    shipped_pour_bc  # pour's BC and, for pour_default, the shipped network, unless in WORK
+    if [ "$pour" = pour_default ]; then train_pour_default; fi
     every_method pour "$pour" pour_bc cubic "$(pour_opts "$pour")" "$(pour_opts "$pour")" \
       "$POUR_FRANKA" "$POUR_KUKA" G2 G6
     ;;

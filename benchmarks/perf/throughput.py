@@ -1140,6 +1140,8 @@ def _header(plan: Plan, argv: list[str]) -> dict:
     import jax
     import mujoco
 
+    from envs.tasks import make_config
+
     device = jax.devices()[0]
     return dict(
         benchmark="throughput",
@@ -1163,6 +1165,7 @@ def _header(plan: Plan, argv: list[str]) -> dict:
         repeats=plan.repeats,
         seed=plan.seed,
         pad_contact=plan.pad_contact,
+        servo=make_config(plan.task).servo,
         backend=plan.backend,
         parts=list(plan.parts),
         notes=NOTES,
@@ -1241,6 +1244,7 @@ def main(argv: list[str] | None = None) -> int:
     # `validate` imported `envs`, which sets the XLA CPU flags before JAX makes its backend.
     import jax
 
+    from envs.tasks import make_config
     from envs.tasks.base import N_SUBSTEPS
 
     kind = str(jax.devices()[0].device_kind)
@@ -1264,6 +1268,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"--merge: {str(out)!r} was measured with --pad-contact "
                 f"{old.get('pad_contact', 'box')}, this run uses {plan.pad_contact}: "
                 "write it to another --out"
+            )
+        # a record from before the servo field ran the servos of the time (hold)
+        servo = make_config(plan.task).servo
+        if old is not None and old.get("servo", "hold") != servo:
+            raise ValueError(
+                f"--merge: {str(out)!r} was measured with the {old.get('servo', 'hold')!r} "
+                f"joint servos, this run uses {servo!r}: write it to another --out"
             )
     except ValueError as err:
         fail(f"{PROG}: error: {err}")

@@ -29,9 +29,9 @@ outcome:
   the surface (table, or the platform within its footprint + margin) under the flange xy
   of that step; grey: the surface itself.
 - bottom: the tool's swing angle (deg) about world x (``--tilt-axis x``) or y, as
-  `dpadapt_jax.adaptation.observation_tilt` computes it from the observation. Default: x, but
-  y for pour, whose expert tilts the teapot about its own y axis (theta_x stays near 0);
-  with the pot turned sideways (``--option object_yaw=1.5708``) that axis is world x again.
+  `dpadapt_jax.adaptation.observation_tilt` computes it from the observation. Default: x,
+  the axis about which pour's expert tilts the teapot (its own y axis) with the pot sideways,
+  pour's default; with the spout along +x (``--option object_yaw=0``) it is world y.
   The rollout's QP has no rotation rows, so no tilt bound is drawn; for pour the task's
   ``pour_angle`` (a threshold on the teapot's tilt, not a constraint) is drawn dotted.
 

@@ -54,10 +54,10 @@ from benchmarks.common import (
     parse_policy_args,
     parse_task_options,
     policy_label,
+    shipped_policy,
 )
 from dpadapt_jax.files import write_json
 
-POLICY_ROOT = Path("results") / "policies"
 DEFAULT_OUT = Path("out") / "sweep.csv"
 DEFAULTS = dict(  # the no-argument sweep: <= 5 minutes on 2 CPU cores
     task="pick_place",
@@ -215,16 +215,12 @@ def _parser() -> argparse.ArgumentParser:
         help="episodes per compiled call (default 64 CPU, 4096 GPU; on CPU keep it under about "
         "180: the README's performance notes say why)",
     )
+    shipped = "default: the task's shipped one, benchmarks.common.DEFAULT_POLICIES"
+    p.add_argument("--checkpoint", help=f"diffusion policy ({shipped})")
+    p.add_argument("--bc-checkpoint", help=f"BC policy ({shipped})")
+    p.add_argument("--dp3-checkpoint", help=f"point-cloud diffusion policy ({shipped})")
     p.add_argument(
-        "--checkpoint", help="diffusion policy (default results/policies/TASK/diffusion)"
-    )
-    p.add_argument("--bc-checkpoint", help="BC policy (default results/policies/TASK/bc)")
-    p.add_argument(
-        "--dp3-checkpoint", help="point-cloud diffusion policy (default results/policies/TASK/dp3)"
-    )
-    p.add_argument(
-        "--ours-checkpoint",
-        help="point-cloud policy with the grasp map G*prob (default results/policies/TASK/ours)",
+        "--ours-checkpoint", help=f"point-cloud policy with the grasp map G*prob ({shipped})"
     )
     p.add_argument(
         "--policy",
@@ -343,7 +339,7 @@ def _checkpoint_path(args: argparse.Namespace, task: str, policy: str) -> Path:
     from dpadapt_jax import methods as me
 
     flag = me.POLICIES[policy].flag
-    return Path(getattr(args, flag.lstrip("-").replace("-", "_")) or POLICY_ROOT / task / policy)
+    return Path(getattr(args, flag.lstrip("-").replace("-", "_")) or shipped_policy(task, policy))
 
 
 def _all_methods(args: argparse.Namespace, task: str) -> list[str]:
@@ -690,7 +686,7 @@ def _check_existing(spec: Spec) -> None:
             raise ValueError(
                 f"{path} is not a sweep settings file ({err}): use another --out"
             ) from err
-        from envs.tasks import make_config
+        from envs.tasks import recorded_fields
 
         held_backend = json.loads(path.read_text()).get("backend", "jax")
         if held_backend != spec.backend:
@@ -699,9 +695,8 @@ def _check_existing(spec: Spec) -> None:
                 f"not {spec.backend}: use another --out"
             )
         want = json.loads(json.dumps(spec.settings()["task_config"]))
-        # A field added after the file was written held its default for those cells.
-        default = json.loads(json.dumps(dataclasses.asdict(make_config(spec.task))))
-        held = {**{f: default[f] for f in set(default) - set(held)}, **held}
+        # A field added after the file was written held its default then for those cells.
+        held = json.loads(json.dumps(recorded_fields(spec.task, held)))
         for field in sorted(set(held) | set(want)):
             if held.get(field) != want.get(field):
                 raise ValueError(

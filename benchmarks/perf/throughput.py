@@ -102,6 +102,7 @@ from benchmarks.common import (
     check_output_file,
     fail,
     git_sha,
+    shipped_policy,
 )
 from benchmarks.perf.timing import time_compiled
 from dpadapt_jax.files import write_json
@@ -330,7 +331,7 @@ def _policy_source(task: str, policy: str | None) -> tuple[Path | None, Path | N
             raise ValueError(f"--policy {policy!r} holds no checkpoint")
         candidates = [path]
     else:
-        candidates = [REPO / "results" / "policies" / task / "diffusion"]
+        candidates = [REPO / shipped_policy(task)]
     for path in candidates:
         if latest_step(path) is not None:
             stored = read_meta(path)["policy_config"]
@@ -1139,6 +1140,8 @@ def _header(plan: Plan, argv: list[str]) -> dict:
     import jax
     import mujoco
 
+    from envs.tasks import make_config
+
     device = jax.devices()[0]
     return dict(
         benchmark="throughput",
@@ -1162,6 +1165,7 @@ def _header(plan: Plan, argv: list[str]) -> dict:
         repeats=plan.repeats,
         seed=plan.seed,
         pad_contact=plan.pad_contact,
+        servo=make_config(plan.task).servo,
         backend=plan.backend,
         parts=list(plan.parts),
         notes=NOTES,
@@ -1240,6 +1244,7 @@ def main(argv: list[str] | None = None) -> int:
     # `validate` imported `envs`, which sets the XLA CPU flags before JAX makes its backend.
     import jax
 
+    from envs.tasks import make_config
     from envs.tasks.base import N_SUBSTEPS
 
     kind = str(jax.devices()[0].device_kind)
@@ -1263,6 +1268,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"--merge: {str(out)!r} was measured with --pad-contact "
                 f"{old.get('pad_contact', 'box')}, this run uses {plan.pad_contact}: "
                 "write it to another --out"
+            )
+        # a record from before the servo field ran the servos of the time (hold)
+        servo = make_config(plan.task).servo
+        if old is not None and old.get("servo", "hold") != servo:
+            raise ValueError(
+                f"--merge: {str(out)!r} was measured with the {old.get('servo', 'hold')!r} "
+                f"joint servos, this run uses {servo!r}: write it to another --out"
             )
     except ValueError as err:
         fail(f"{PROG}: error: {err}")

@@ -60,9 +60,10 @@ class PourConfig:
       cup_xy: cup centre (m).
       position_noise: half-range of the uniform teapot offset on the platform (m).
       yaw_noise: half-range of the uniform teapot yaw (rad).
-      object_yaw: nominal teapot yaw (rad): 0 points the spout along +x, away from the
-        robot; pi/2 along +y, sideways towards the cup (a pour the Kuka's wrist can reach,
-        `results/README.md`).
+      object_yaw: nominal teapot yaw (rad): pi/2 (the default) points the spout along +y,
+        sideways towards the cup, a pour the Kuka's wrist can reach; 0 along +x, away from
+        the robot, the default until the cubic servos, where the Kuka's tilt runs joint 6
+        into its limit (`results/README.md`).
       pour_angle: tilt (rad) past which the teapot pours (or spills).
       max_steps: episode length limit (control steps, 10 Hz).
       collision_force: gripper-vs-table/platform force that counts as a collision (N).
@@ -72,8 +73,8 @@ class PourConfig:
         joints); see `envs.tasks.base.START_POSES`.
       pad_contact: "box" (the pads themselves meet the table and platform) or "edge" (a
         capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
-      servo: how the joint servos reach each control tick's targets: "hold" or "cubic"
-        (`envs.controller.SERVOS`).
+      servo: how the joint servos reach each control tick's targets: "cubic" (the default)
+        or "hold" (the default until the cubic servos; `envs.controller.SERVOS`).
       tilt_map: whether the adapting methods map the tool's tilt between grippers by the
         paper's eq. 2 (`dpadapt_jax.adaptation.observe_angle` / `adapt_angle`; where the
         TCP offsets differ). Off, they adapt the flange height and the opening alone, and
@@ -87,14 +88,14 @@ class PourConfig:
     cup_xy: tuple[float, float] = SceneOptions.cup_xy
     position_noise: float = 0.01
     yaw_noise: float = math.radians(10.0)
-    object_yaw: float = 0.0
+    object_yaw: float = math.pi / 2
     pour_angle: float = math.radians(45.0)
     max_steps: int = 140
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
     return_height: float = CARRY_HEIGHT
     start_pose: str = "tcp"
     pad_contact: str = "box"
-    servo: str = "hold"
+    servo: str = "cubic"
     tilt_map: bool = True
 
     def __post_init__(self):

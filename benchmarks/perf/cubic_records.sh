@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Run D (results/README.md, "Next on the GPU"): the records that the cubic default still lacks,
+# side by side on one card, no training (every policy they run is shipped):
+#
+#   bash benchmarks/perf/cubic_records.sh ROOT
+#
+# starts three detached jobs (benchmarks/perf/detached.sh), each writing under its own folder:
+#   ROOT/f  tasks_gpu.sh flip with FLIP_SWEEPS=case2: case 2 with the tilt-noise policy
+#           (case2_tilt_noise.*) beside pour with every method on the Franka
+#           (pour_franka_cubic.*);
+#   ROOT/k  tasks_gpu.sh pour on the Kuka alone (pour_kuka_cubic.*);
+#   ROOT/v  vision_gpu.sh cubic: Table I's cases 1-3 with every paper row
+#           (case{1,2,3}_vision_cubic.*).
+# Then wait on each in turn, call after call, until all three have ended:
+#   bash benchmarks/perf/detached.sh wait ROOT/f SECONDS $OUT/f   (and ROOT/k, ROOT/v)
+# SWEEP_BATCH (900 for the state and pour sweeps, VISION_BATCH 1024 for the point-cloud ones)
+# makes each sweep write its cells batch by batch and bounds its memory; EPISODES (100) and
+# SWEEP_EPISODES shrink a rehearsal.
+set -euo pipefail
+root=${1:?usage: cubic_records.sh ROOT}
+here=$(dirname "${BASH_SOURCE[0]}")
+batch=${SWEEP_BATCH:-900} vision_batch=${VISION_BATCH:-1024}
+export PYTHONUNBUFFERED=1
+FLIP_SWEEPS=case2 SWEEP_BATCH=$batch bash "$here/detached.sh" start "$root/f" \
+  bash "$here/tasks_gpu.sh" flip "$root/f" "$root/f/out"
+POUR_POLICY=pour_default POUR_FRANKA="" SWEEP_BATCH=$batch bash "$here/detached.sh" start \
+  "$root/k" bash "$here/tasks_gpu.sh" pour "$root/k" "$root/k/out"
+SWEEP_BATCH=$vision_batch bash "$here/detached.sh" start "$root/v" \
+  bash "$here/vision_gpu.sh" cubic "$root/v" "$root/v/out"

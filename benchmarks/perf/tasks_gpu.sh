@@ -302,7 +302,7 @@ case "$part" in
     ;;
   rest)
     echo "== the rest of the first run, and pick-and-place for the cubic default $(date +%T)"
-    # pour's BC is shipped (results/policies/pour/bc_cubic); the default network is not
+    # pour's BC and (since run C) its default network are shipped: train_pour_default copies it
     shipped_pour_bc
     status=0
     bash "$self" pick_train "$work" "$out" > "$out/pick_train.log" 2>&1 &
@@ -400,7 +400,7 @@ results/policies/pick_place/bc_cubic" $FLIP_SWEEPS > "$out/flip_pick.log" 2>&1 &
     ;;
   last)
     echo "== what the second run (git 2782b97) left: pour on the Franka, the heatmap $(date +%T)"
-    # the shipped policies where they exist; pour's default network is not shipped
+    # the shipped policies where they exist (pour's default network too, since run C)
     shipped_pour_bc
     [ -d "$work/pick_cubic" ] || cp -r results/policies/pick_place/diffusion_cubic "$work/pick_cubic"
     status=0

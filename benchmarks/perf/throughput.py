@@ -238,6 +238,7 @@ class Plan:
     repeats: int
     seed: int
     pad_contact: str
+    servo: str  # the task's joint servos (its default config's), which the record names
     backend: str
     exhaustive_solver: bool
     replay_iterations: int | None
@@ -267,7 +268,8 @@ def validate(args: argparse.Namespace) -> Plan:
             f"--pad-contact {args.pad_contact!r} is unknown; known: {', '.join(PAD_CONTACTS)}"
         )
     check_backend_flag(args.backend)
-    max_steps = make_config(args.task).max_steps
+    task_config = make_config(args.task)
+    max_steps = task_config.max_steps
     for flag, value, low, high in (
         ("--steps", args.steps, 1, 10_000),
         ("--sequential-episodes", args.sequential_episodes, 1, 10_000),
@@ -308,6 +310,7 @@ def validate(args: argparse.Namespace) -> Plan:
         repeats=args.repeats,
         seed=args.seed,
         pad_contact=args.pad_contact,
+        servo=task_config.servo,
         backend=args.backend,
         exhaustive_solver=args.exhaustive_solver,
         replay_iterations=args.replay_iterations,
@@ -1140,8 +1143,6 @@ def _header(plan: Plan, argv: list[str]) -> dict:
     import jax
     import mujoco
 
-    from envs.tasks import make_config
-
     device = jax.devices()[0]
     return dict(
         benchmark="throughput",
@@ -1165,7 +1166,7 @@ def _header(plan: Plan, argv: list[str]) -> dict:
         repeats=plan.repeats,
         seed=plan.seed,
         pad_contact=plan.pad_contact,
-        servo=make_config(plan.task).servo,
+        servo=plan.servo,
         backend=plan.backend,
         parts=list(plan.parts),
         notes=NOTES,
@@ -1244,7 +1245,6 @@ def main(argv: list[str] | None = None) -> int:
     # `validate` imported `envs`, which sets the XLA CPU flags before JAX makes its backend.
     import jax
 
-    from envs.tasks import make_config
     from envs.tasks.base import N_SUBSTEPS
 
     kind = str(jax.devices()[0].device_kind)
@@ -1270,11 +1270,10 @@ def main(argv: list[str] | None = None) -> int:
                 "write it to another --out"
             )
         # a record from before the servo field ran the servos of the time (hold)
-        servo = make_config(plan.task).servo
-        if old is not None and old.get("servo", "hold") != servo:
+        if old is not None and old.get("servo", "hold") != plan.servo:
             raise ValueError(
                 f"--merge: {str(out)!r} was measured with the {old.get('servo', 'hold')!r} "
-                f"joint servos, this run uses {servo!r}: write it to another --out"
+                f"joint servos, this run uses {plan.servo!r}: write it to another --out"
             )
     except ValueError as err:
         fail(f"{PROG}: error: {err}")

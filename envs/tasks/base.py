@@ -210,7 +210,9 @@ class Task:
         self.object_dof = int(m0.jnt_dofadr[m0.body_jntadr[self.ids.object_body]])
         self.init_data = initial_data(self.mj_models)
         self.geometry = GripperGeometry.stack(self.grippers)
-        self.controller_config = ControllerConfig(servo=getattr(config, "servo", "cubic"))
+        self.controller_config = ControllerConfig(
+            servo=getattr(config, "servo", ControllerConfig.servo)
+        )
         self.obs_layout = ObsLayout.for_task(self.has_cup)
         self.observation_size = self.obs_layout.obs_dim
         self.action_size = ACTION_SIZE

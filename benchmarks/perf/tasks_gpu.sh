@@ -83,6 +83,9 @@ HEATMAP_GRID=${HEATMAP_GRID:-}
 # GPU). A sweep writes its cells batch by batch, so a smaller batch loses less to a machine
 # that goes back mid-run (run C's pour, 2,700 episodes in one batch, wrote nothing in 20 min).
 BATCH_OPT=${SWEEP_BATCH:+--batch $SWEEP_BATCH}
+# every_method's and cubic_sweeps' sweeps log to their own files with the sweep's progress
+# lines (a start line, then one per batch, the first after its compile), so a run that the
+# machine's time stops says in its log how far it got.
 FLIP_SWEEPS=${FLIP_SWEEPS:-heatmap case2}
 PUSH_FRANKA=${PUSH_FRANKA:-G0,G1,G2,G5} PUSH_KUKA=${PUSH_KUKA:-G5,G6}
 mkdir -p "$work" "$out"
@@ -154,7 +157,7 @@ every_method() {
     # shellcheck disable=SC2086
     python -m benchmarks.sweep --task "$task" --robot "$arm" --grippers "${on[$arm]}" \
       --methods "$ALL" $opts --checkpoint "$work/$policy" --bc-checkpoint "$work/$bc" \
-      --episodes "$EPISODES" $BATCH_OPT --quiet --out "$out/${task}_${arm}_$suffix.csv" \
+      --episodes "$EPISODES" $BATCH_OPT --out "$out/${task}_${arm}_$suffix.csv" \
       > "$out/${task}_$arm.log" 2>&1 &
     pids+=($!)
   done
@@ -187,7 +190,7 @@ cubic_sweeps() {
     fi
     # shellcheck disable=SC2086
     python -m benchmarks.sweep $args --option servo=cubic $extra --episodes "$EPISODES" \
-      $BATCH_OPT --seed 0 --quiet --out "$out/${name}_$suffix.csv" > "$out/${suffix}_$name.log" 2>&1 &
+      $BATCH_OPT --seed 0 --out "$out/${name}_$suffix.csv" > "$out/${suffix}_$name.log" 2>&1 &
     pids+=($!)
   done
   for pid in "${pids[@]}"; do wait "$pid" || status=1; done

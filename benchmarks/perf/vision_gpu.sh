@@ -91,7 +91,7 @@ print(reproduce.EXPERIMENTS['${case}_vision'][0])") --option servo=cubic \
       --checkpoint results/policies/pick_place/diffusion_cubic_tilt_noise \
       --bc-checkpoint results/policies/pick_place/bc_cubic --dp3-checkpoint "$work/dp3_cubic" \
       --ours-checkpoint "$work/ours_cubic" --episodes "$SWEEP_EPISODES" $BATCH_OPT --seed 0 \
-      --quiet --out "$out/${case}_vision_cubic.csv" > "$out/${case}_vision_cubic.log" 2>&1 &
+      --out "$out/${case}_vision_cubic.csv" > "$out/${case}_vision_cubic.log" 2>&1 &
     pids+=($!)
   done
   for pid in "${pids[@]}"; do wait "$pid" || status=1; done

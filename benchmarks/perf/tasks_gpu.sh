@@ -101,17 +101,28 @@ train() {  # name, then benchmarks.train's arguments
   echo "== trained $name $(date +%T)"
 }
 
-# pour's BC into WORK/pour_bc unless it is there: the shipped one (results/policies/pour/bc_cubic)
-shipped_pour_bc() {
-  [ -d "$work/pour_bc" ] || cp -r results/policies/pour/bc_cubic "$work/pour_bc"
+# The policies that are shipped, by their names here: a part that finds one of them not trained
+# in WORK runs the shipped export in place, so that the records' `checkpoint` column names the
+# shipped path (results/policies/...), not a folder of the device.
+declare -A SHIPPED=([pour_bc]=results/policies/pour/bc_cubic
+  [pour_default]=results/policies/pour/diffusion_default_cubic)
+policy_dir() {  # the export that policy NAME runs: WORK/NAME if trained there, else the shipped one
+  if [ ! -d "$work/$1" ] && [ -n "${SHIPPED[$1]:-}" ] && [ -d "${SHIPPED[$1]}" ]; then
+    echo "${SHIPPED[$1]}"
+  else
+    echo "$work/$1"
+  fi
 }
 
-# pour's default network into WORK/pour_default unless it is there: the shipped one
-# (results/policies/pour/diffusion_default_cubic, run C's training), else trained here
-SHIPPED_POUR_DEFAULT=results/policies/pour/diffusion_default_cubic
+# pour's BC: the shipped one (policy_dir finds it), so nothing to do
+shipped_pour_bc() {
+  [ -d "$(policy_dir pour_bc)" ] || { echo "== no pour BC: ${SHIPPED[pour_bc]} is missing" >&2; exit 1; }
+}
+
+# pour's default network: WORK/pour_default or the shipped one (run C's training), else
+# trained here
 train_pour_default() {
-  [ -d "$work/pour_default" ] && return 0
-  if [ -d "$SHIPPED_POUR_DEFAULT" ]; then cp -r "$SHIPPED_POUR_DEFAULT" "$work/pour_default"; return 0; fi
+  [ -d "$(policy_dir pour_default)" ] && return 0
   # shellcheck disable=SC2086
   train pour_default --task pour --data "$POUR_DATA" --config default --steps "$STEPS" $COMMON
 }
@@ -156,7 +167,7 @@ every_method() {
     [ -n "${on[$arm]}" ] || continue
     # shellcheck disable=SC2086
     python -m benchmarks.sweep --task "$task" --robot "$arm" --grippers "${on[$arm]}" \
-      --methods "$ALL" $opts --checkpoint "$work/$policy" --bc-checkpoint "$work/$bc" \
+      --methods "$ALL" $opts --checkpoint "$(policy_dir "$policy")" --bc-checkpoint "$(policy_dir "$bc")" \
       --episodes "$EPISODES" $BATCH_OPT --out "$out/${task}_${arm}_$suffix.csv" \
       > "$out/${task}_$arm.log" 2>&1 &
     pids+=($!)
@@ -166,7 +177,7 @@ every_method() {
     [ -n "${on[$arm]}" ] || continue
     # shellcheck disable=SC2086
     python -m benchmarks.tools.plot_trajectory --task "$task" --robot "$arm" \
-      --gripper "${fig[$arm]}" --methods dp,dp_ap $fig_opts --policy "$work/$policy" \
+      --gripper "${fig[$arm]}" --methods dp,dp_ap $fig_opts --policy "$(policy_dir "$policy")" \
       --out "$out/${task}_${arm}_${suffix}_trajectory.png" || status=1
   done
   tail -n 14 "$out"/"${task}"_*_"$suffix".md
@@ -305,7 +316,7 @@ case "$part" in
     ;;
   rest)
     echo "== the rest of the first run, and pick-and-place for the cubic default $(date +%T)"
-    # pour's BC and (since run C) its default network are shipped: train_pour_default copies it
+    # pour's BC and (since run C) its default network are shipped: policy_dir finds them
     shipped_pour_bc
     status=0
     bash "$self" pick_train "$work" "$out" > "$out/pick_train.log" 2>&1 &
@@ -322,7 +333,7 @@ case "$part" in
         # shellcheck disable=SC2086
         python -m benchmarks.tools.plot_trajectory --task pour --robot franka --gripper "$g" \
           --methods dp_adapt,dp_ap --rotation-map "$map" $(pour_opts pour_default) \
-          --policy "$work/pour_default" --out "$out/pour_franka_${g}_rotation_${map}.png" \
+          --policy "$(policy_dir pour_default)" --out "$out/pour_franka_${g}_rotation_${map}.png" \
           > "$out/rotation_${g}_${map}.log" 2>&1 &
         figs+=($!)
       done
@@ -415,7 +426,7 @@ results/policies/pick_place/bc_cubic" $FLIP_SWEEPS > "$out/flip_pick.log" 2>&1 &
     # shellcheck disable=SC2086
     python -m benchmarks.sweep --task pour --robot franka --grippers G2,G5 \
       --methods dp_adapt,dp_ap,dp_ap_posthoc,dp_ap_all,dp_guided $(pour_opts pour_default) \
-      --option tilt_map=false --checkpoint "$work/pour_default" --episodes "$EPISODES" --quiet \
+      --option tilt_map=false --checkpoint "$(policy_dir pour_default)" --episodes "$EPISODES" --quiet \
       --out "$out/pour_franka_tilt_map_off.csv" > "$out/tilt_map_off.log" 2>&1 &
     flat=$!
     POUR_POLICY=pour_default POUR_KUKA="" bash "$self" pour "$work" "$out" > "$out/pour.log" 2>&1 \

@@ -71,12 +71,15 @@ elif [ "$part" = cubic ]; then
   DATA=${CUBIC_DATA:-results/datasets/pick_place_g0_cubic}
   noise=${TILT_NOISE:-0.5} ggcnn=${GGCNN:-results/policies/grasp/ggcnn}
   status=0 pids=()
-  for name in dp3_cubic ours_cubic; do  # the shipped ones (run C's trainings) when there
+  # the shipped ones (run C's trainings) run in place, so that the rows' `checkpoint` names
+  # the shipped path; trained into WORK only where neither WORK nor the tree has them
+  declare -A dir=()
+  for name in dp3_cubic ours_cubic; do
     shipped=results/policies/pick_place/$name
-    [ -d "$work/$name" ] || [ ! -d "$shipped" ] || cp -r "$shipped" "$work/$name"
+    if [ ! -d "$work/$name" ] && [ -d "$shipped" ]; then dir[$name]=$shipped; else dir[$name]=$work/$name; fi
   done
-  [ -d "$work/dp3_cubic" ] || { train_dp3 dp3_cubic --tilt-noise-deg "$noise" & pids+=($!); }
-  [ -d "$work/ours_cubic" ] || {
+  [ -d "${dir[dp3_cubic]}" ] || { train_dp3 dp3_cubic --tilt-noise-deg "$noise" & pids+=($!); }
+  [ -d "${dir[ours_cubic]}" ] || {
     train_dp3 ours_cubic --tilt-noise-deg "$noise" --grasp-map "$ggcnn" & pids+=($!)
   }
   for pid in "${pids[@]}"; do wait "$pid" || status=1; done
@@ -89,8 +92,8 @@ elif [ "$part" = cubic ]; then
     python -m benchmarks.sweep $(python -c "from benchmarks import reproduce; \
 print(reproduce.EXPERIMENTS['${case}_vision'][0])") --option servo=cubic \
       --checkpoint results/policies/pick_place/diffusion_cubic_tilt_noise \
-      --bc-checkpoint results/policies/pick_place/bc_cubic --dp3-checkpoint "$work/dp3_cubic" \
-      --ours-checkpoint "$work/ours_cubic" --episodes "$SWEEP_EPISODES" $BATCH_OPT --seed 0 \
+      --bc-checkpoint results/policies/pick_place/bc_cubic --dp3-checkpoint "${dir[dp3_cubic]}" \
+      --ours-checkpoint "${dir[ours_cubic]}" --episodes "$SWEEP_EPISODES" $BATCH_OPT --seed 0 \
       --out "$out/${case}_vision_cubic.csv" > "$out/${case}_vision_cubic.log" 2>&1 &
     pids+=($!)
   done

@@ -18,14 +18,15 @@
 # 3 while one still runs, 1 if one failed.
 # SWEEP_BATCH (900 for the state and pour sweeps, VISION_BATCH 1024 for the point-cloud ones)
 # makes each sweep write its cells batch by batch and bounds its memory; EPISODES (100) and
-# SWEEP_EPISODES shrink a rehearsal.
+# SWEEP_EPISODES shrink a rehearsal; CUBIC_JOBS ("f k v") picks the jobs to start and wait on.
 set -euo pipefail
 root=${1:?usage: cubic_records.sh ROOT [wait SECONDS OUT]}
 here=$(dirname "${BASH_SOURCE[0]}")
+jobs=${CUBIC_JOBS:-f k v}  # which of the three to start and wait on
 if [ "${2:-}" = wait ]; then
   seconds=${3:?usage: cubic_records.sh ROOT wait SECONDS OUT} back=${4:?usage: cubic_records.sh ROOT wait SECONDS OUT}
   end=$((SECONDS + seconds)) status=0
-  for job in f k v; do
+  for job in $jobs; do
     left=$((end - SECONDS)); [ "$left" -gt 0 ] || left=0
     echo "=== job $job (waiting up to $left s) $(date +%T)"
     rc=0; bash "$here/detached.sh" wait "$root/$job" "$left" "$back/$job" || rc=$?
@@ -36,9 +37,15 @@ if [ "${2:-}" = wait ]; then
 fi
 batch=${SWEEP_BATCH:-900} vision_batch=${VISION_BATCH:-1024}
 export PYTHONUNBUFFERED=1
-FLIP_SWEEPS=case2 SWEEP_BATCH=$batch bash "$here/detached.sh" start "$root/f" \
-  bash "$here/tasks_gpu.sh" flip "$root/f" "$root/f/out"
-POUR_POLICY=pour_default POUR_FRANKA="" SWEEP_BATCH=$batch bash "$here/detached.sh" start \
-  "$root/k" bash "$here/tasks_gpu.sh" pour "$root/k" "$root/k/out"
-SWEEP_BATCH=$vision_batch bash "$here/detached.sh" start "$root/v" \
-  bash "$here/vision_gpu.sh" cubic "$root/v" "$root/v/out"
+if [[ " $jobs " == *" f "* ]]; then
+  FLIP_SWEEPS=case2 SWEEP_BATCH=$batch bash "$here/detached.sh" start "$root/f" \
+    bash "$here/tasks_gpu.sh" flip "$root/f" "$root/f/out"
+fi
+if [[ " $jobs " == *" k "* ]]; then
+  POUR_POLICY=pour_default POUR_FRANKA="" SWEEP_BATCH=$batch bash "$here/detached.sh" start \
+    "$root/k" bash "$here/tasks_gpu.sh" pour "$root/k" "$root/k/out"
+fi
+if [[ " $jobs " == *" v "* ]]; then
+  SWEEP_BATCH=$vision_batch bash "$here/detached.sh" start "$root/v" \
+    bash "$here/vision_gpu.sh" cubic "$root/v" "$root/v/out"
+fi

@@ -5,24 +5,27 @@
 #   bash benchmarks/perf/cubic_records.sh ROOT
 #
 # starts three detached jobs (benchmarks/perf/detached.sh), each writing under its own folder:
-#   ROOT/f  tasks_gpu.sh flip with FLIP_SWEEPS=case2: case 2 with the tilt-noise policy
-#           (case2_tilt_noise.*) beside pour with every method on the Franka
-#           (pour_franka_cubic.*);
-#   ROOT/k  tasks_gpu.sh pour on the Kuka alone (pour_kuka_cubic.*);
+#   ROOT/c  tasks_gpu.sh flip with FLIP_SWEEPS=case2 FLIP_POUR=0: case 2 with the tilt-noise
+#           policy (case2_tilt_noise.*);
+#   ROOT/p  tasks_gpu.sh pour with the shipped default network: every method on the Franka
+#           G0/G2/G5 and the Kuka G5/G6 side by side (pour_{franka,kuka}_cubic.*), then the
+#           trajectory figures;
 #   ROOT/v  vision_gpu.sh cubic: Table I's cases 1-3 with every paper row
 #           (case{1,2,3}_vision_cubic.*).
-# Then, call after call until all three have ended,
+# Then, call after call until all have ended,
 #   bash benchmarks/perf/cubic_records.sh ROOT wait SECONDS $OUT
-# waits up to SECONDS in all and packs each job's output into $OUT/f, $OUT/k and $OUT/v
-# (benchmarks/perf/detached.sh wait on each in turn); it exits 0 once all three ended well,
-# 3 while one still runs, 1 if one failed.
-# SWEEP_BATCH (900 for the state and pour sweeps, VISION_BATCH 1024 for the point-cloud ones)
-# makes each sweep write its cells batch by batch and bounds its memory; EPISODES (100) and
-# SWEEP_EPISODES shrink a rehearsal; CUBIC_JOBS ("f k v") picks the jobs to start and wait on.
+# waits up to SECONDS in all and packs each job's output into $OUT/c, $OUT/p and $OUT/v
+# (benchmarks/perf/detached.sh wait on each in turn); it exits 0 once all ended well, 3 while
+# one still runs, 1 if one failed.
+# SWEEP_BATCH (900 for the state and pour sweeps, VISION_BATCH 512 for the point-cloud ones)
+# makes each sweep write its cells batch by batch and bounds its memory: six programs at 900
+# and 1,024 filled an H100's 80 GB (a point-cloud batch of 1,024 asked for 16 GB at once).
+# EPISODES (100) and SWEEP_EPISODES shrink a rehearsal; CUBIC_JOBS ("c p v") picks the jobs
+# to start and wait on.
 set -euo pipefail
 root=${1:?usage: cubic_records.sh ROOT [wait SECONDS OUT]}
 here=$(dirname "${BASH_SOURCE[0]}")
-jobs=${CUBIC_JOBS:-f k v}  # which of the three to start and wait on
+jobs=${CUBIC_JOBS:-c p v}  # which of the three to start and wait on
 if [ "${2:-}" = wait ]; then
   seconds=${3:?usage: cubic_records.sh ROOT wait SECONDS OUT} back=${4:?usage: cubic_records.sh ROOT wait SECONDS OUT}
   end=$((SECONDS + seconds)) status=0
@@ -35,15 +38,15 @@ if [ "${2:-}" = wait ]; then
   command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=memory.used,memory.total,utilization.gpu --format=csv,noheader
   exit "$status"
 fi
-batch=${SWEEP_BATCH:-900} vision_batch=${VISION_BATCH:-1024}
+batch=${SWEEP_BATCH:-900} vision_batch=${VISION_BATCH:-512}
 export PYTHONUNBUFFERED=1
-if [[ " $jobs " == *" f "* ]]; then
-  FLIP_SWEEPS=case2 SWEEP_BATCH=$batch bash "$here/detached.sh" start "$root/f" \
-    bash "$here/tasks_gpu.sh" flip "$root/f" "$root/f/out"
+if [[ " $jobs " == *" c "* ]]; then
+  FLIP_SWEEPS=case2 FLIP_POUR=0 SWEEP_BATCH=$batch bash "$here/detached.sh" start "$root/c" \
+    bash "$here/tasks_gpu.sh" flip "$root/c" "$root/c/out"
 fi
-if [[ " $jobs " == *" k "* ]]; then
-  POUR_POLICY=pour_default POUR_FRANKA="" SWEEP_BATCH=$batch bash "$here/detached.sh" start \
-    "$root/k" bash "$here/tasks_gpu.sh" pour "$root/k" "$root/k/out"
+if [[ " $jobs " == *" p "* ]]; then
+  POUR_POLICY=pour_default SWEEP_BATCH=$batch bash "$here/detached.sh" start "$root/p" \
+    bash "$here/tasks_gpu.sh" pour "$root/p" "$root/p/out"
 fi
 if [[ " $jobs " == *" v "* ]]; then
   SWEEP_BATCH=$vision_batch bash "$here/detached.sh" start "$root/v" \

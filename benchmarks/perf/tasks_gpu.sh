@@ -396,7 +396,8 @@ case "$part" in
     # on the GPU"): the heatmap and case 2 with the tilt-noise policy, compared with the
     # shipped hold sweeps, and pour with every method on the Franka with the tilt map on
     # (pour_default: the shipped one), beside the sweeps. FLIP_SWEEPS picks the state
-    # policy's experiments (heatmap case2; run C finished the heatmap).
+    # policy's experiments (heatmap case2; run C finished the heatmap); FLIP_POUR=0 leaves
+    # the pour out.
     echo "== the state policies' sweeps for the cubic default $(date +%T)"
     noise_policy=results/policies/pick_place/diffusion_cubic_tilt_noise
     shipped_pour_bc
@@ -405,11 +406,14 @@ case "$part" in
     cubic_sweeps tilt_noise "--checkpoint $noise_policy --bc-checkpoint \
 results/policies/pick_place/bc_cubic" $FLIP_SWEEPS > "$out/flip_pick.log" 2>&1 &
     pick=$!
-    train_pour_default
-    POUR_POLICY=pour_default POUR_KUKA="" bash "$self" pour "$work" "$out" > "$out/pour.log" 2>&1 \
-      || status=1
+    if [ "${FLIP_POUR:-1}" = 1 ]; then  # FLIP_POUR=0: the state policy's sweeps alone
+      train_pour_default
+      POUR_POLICY=pour_default POUR_KUKA="" bash "$self" pour "$work" "$out" > "$out/pour.log" \
+        2>&1 || status=1
+    fi
     wait "$pick" || status=1
-    tail -n 30 "$out/flip_pick.log" "$out/pour.log"
+    tail -n 30 "$out/flip_pick.log"
+    [ ! -f "$out/pour.log" ] || tail -n 30 "$out/pour.log"
     exit "$status"
     ;;
   last)

@@ -79,6 +79,9 @@ CONFIGS = {  # --config presets; explicit arguments override them
     "smoke": dict(grippers="G0,G1", methods="dp,dp_ap,bc,oracle", episodes=3, max_steps=16),
 }
 DEFAULT_BATCH = {"cpu": 64, "gpu": 4096}
+# jaxlib's LAPACK kernels split a batch of more than about 180 of the scenes' factorizations
+# over XLA's CPU thread pool from inside that pool; a 2-core host hung at 300 and 400
+MAX_CPU_BATCH = 160
 MAX_GRID_GRIPPERS = 10_000  # the heatmap has 40; each gripper is a C-compiled model
 PROGRAMS = ("one", "per-kind")
 MAX_BATCH = 1_000_000
@@ -577,8 +580,14 @@ def complete_spec(args: argparse.Namespace, found: dict) -> Spec:
         external = policy_label(args.policy, kwargs, bundle)
         methods = _rows_for_level(methods, bundle.policy, found["methods_all"], args.policy)
     batch = v["batch"]
+    on_cpu = jax.default_backend() == "cpu"
     if batch is None:
-        batch = DEFAULT_BATCH["cpu" if jax.default_backend() == "cpu" else "gpu"]
+        batch = DEFAULT_BATCH["cpu" if on_cpu else "gpu"]
+    elif on_cpu and batch > MAX_CPU_BATCH:
+        raise ValueError(
+            f"--batch={batch}: on CPU allowed 1 to {MAX_CPU_BATCH}; larger batches of MJX's "
+            "factorizations can hang jaxlib's CPU thread pool (README, performance notes)"
+        )
     obj, grippers, checkpoints, out = (
         found[k] for k in ("object", "grippers", "checkpoints", "out")
     )

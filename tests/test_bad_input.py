@@ -121,6 +121,7 @@ CASES = [
     *_numbers("sweep", "--seed", INT_BAD, zero=False),
     *_numbers("sweep", "--max-steps", INT_BAD),
     *_numbers("sweep", "--batch", INT_BAD),
+    _case("sweep", "--batch over the CPU's bound", {"--batch": "161"}, "on CPU allowed 1 to 160"),
     *_numbers("sweep", "--devices", INT_BAD),
     *_numbers("sweep", "--platform-h", FLOAT_BAD, "platform_h"),
     *_numbers("sweep", "--num-processes", INT_BAD, extra=MULTIHOST),

@@ -17,9 +17,10 @@
 # waits up to SECONDS in all and packs each job's output into $OUT/c, $OUT/p and $OUT/v
 # (benchmarks/perf/detached.sh wait on each in turn); it exits 0 once all ended well, 3 while
 # one still runs, 1 if one failed.
-# SWEEP_BATCH (900 for the state and pour sweeps, VISION_BATCH 512 for the point-cloud ones)
-# makes each sweep write its cells batch by batch and bounds its memory: six programs at 900
-# and 1,024 filled an H100's 80 GB (a point-cloud batch of 1,024 asked for 16 GB at once).
+# SWEEP_BATCH (900 for case 2, POUR_BATCH 300 for pour, VISION_BATCH 512 for the point-cloud
+# sweeps) makes each sweep write its cells batch by batch and bounds its memory: six programs
+# at 900 and 1,024 filled an H100's 80 GB (a point-cloud batch of 1,024 asked for 16 GB at
+# once), and pour's first batch of 900 had not ended after 7 minutes among them.
 # EPISODES (100) and SWEEP_EPISODES shrink a rehearsal; CUBIC_JOBS ("c p v") picks the jobs
 # to start and wait on.
 set -euo pipefail
@@ -38,14 +39,14 @@ if [ "${2:-}" = wait ]; then
   command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=memory.used,memory.total,utilization.gpu --format=csv,noheader
   exit "$status"
 fi
-batch=${SWEEP_BATCH:-900} vision_batch=${VISION_BATCH:-512}
+batch=${SWEEP_BATCH:-900} pour_batch=${POUR_BATCH:-300} vision_batch=${VISION_BATCH:-512}
 export PYTHONUNBUFFERED=1
 if [[ " $jobs " == *" c "* ]]; then
   FLIP_SWEEPS=case2 FLIP_POUR=0 SWEEP_BATCH=$batch bash "$here/detached.sh" start "$root/c" \
     bash "$here/tasks_gpu.sh" flip "$root/c" "$root/c/out"
 fi
 if [[ " $jobs " == *" p "* ]]; then
-  POUR_POLICY=pour_default SWEEP_BATCH=$batch bash "$here/detached.sh" start "$root/p" \
+  POUR_POLICY=pour_default SWEEP_BATCH=$pour_batch bash "$here/detached.sh" start "$root/p" \
     bash "$here/tasks_gpu.sh" pour "$root/p" "$root/p/out"
 fi
 if [[ " $jobs " == *" v "* ]]; then

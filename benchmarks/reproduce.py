@@ -103,7 +103,6 @@ _HOLD_POUR_RUNS = (
     f"{_HOLD_POUR} --policy results/policies/pour/diffusion",
 )
 HOLD = {
-    "case2": (_HOLD_PICK, None),
     "case1_vision": (_HOLD_VISION, None),
     "case2_vision": (_HOLD_VISION, None),
     "case3_vision": (_HOLD_VISION, None),

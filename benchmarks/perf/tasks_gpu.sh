@@ -101,17 +101,14 @@ train() {  # name, then benchmarks.train's arguments
   echo "== trained $name $(date +%T)"
 }
 
-# The policies that are shipped, by their names here: a part that finds one of them not trained
-# in WORK runs the shipped export in place, so that the records' `checkpoint` column names the
-# shipped path (results/policies/...), not a folder of the device.
+# The policies that are shipped, by their names here (benchmarks/perf/shipped.sh says how a
+# part picks between WORK's and the shipped export).
+# shellcheck source=benchmarks/perf/shipped.sh
+. "$(dirname "${BASH_SOURCE[0]}")/shipped.sh"
 declare -A SHIPPED=([pour_bc]=results/policies/pour/bc_cubic
   [pour_default]=results/policies/pour/diffusion_default_cubic)
-policy_dir() {  # the export that policy NAME runs: WORK/NAME if trained there, else the shipped one
-  if [ ! -d "$work/$1" ] && [ -n "${SHIPPED[$1]:-}" ] && [ -d "${SHIPPED[$1]}" ]; then
-    echo "${SHIPPED[$1]}"
-  else
-    echo "$work/$1"
-  fi
+policy_dir() {  # the export that policy NAME runs
+  run_dir "$work" "$1" "${SHIPPED[$1]:-}"
 }
 
 # pour's BC: the shipped one (policy_dir finds it), so nothing to do

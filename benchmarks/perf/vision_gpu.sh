@@ -73,10 +73,11 @@ elif [ "$part" = cubic ]; then
   status=0 pids=()
   # the shipped ones (run C's trainings) run in place, so that the rows' `checkpoint` names
   # the shipped path; trained into WORK only where neither WORK nor the tree has them
+  # shellcheck source=benchmarks/perf/shipped.sh
+  . "$(dirname "${BASH_SOURCE[0]}")/shipped.sh"
   declare -A dir=()
   for name in dp3_cubic ours_cubic; do
-    shipped=results/policies/pick_place/$name
-    if [ ! -d "$work/$name" ] && [ -d "$shipped" ]; then dir[$name]=$shipped; else dir[$name]=$work/$name; fi
+    dir[$name]=$(run_dir "$work" "$name" "results/policies/pick_place/$name")
   done
   [ -d "${dir[dp3_cubic]}" ] || { train_dp3 dp3_cubic --tilt-noise-deg "$noise" & pids+=($!); }
   [ -d "${dir[ours_cubic]}" ] || {

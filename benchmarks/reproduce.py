@@ -88,14 +88,6 @@ EXPERIMENTS = {  # name -> (sweep arguments, trajectory figure arguments or None
 # those demonstrations (sweep arguments, figure arguments), so that each still reproduces its
 # shipped record (results/README.md, "The cubic default"). EXPERIMENTS holds the arguments
 # with today's defaults.
-_HOLD_PICK = (
-    "--option servo=hold --checkpoint results/policies/pick_place/diffusion "
-    "--bc-checkpoint results/policies/pick_place/bc"
-)
-_HOLD_VISION = (
-    f"{_HOLD_PICK} --dp3-checkpoint results/policies/pick_place/dp3 "
-    "--ours-checkpoint results/policies/pick_place/ours"
-)
 _HOLD_POUR = "--option servo=hold --option object_yaw=0"
 _HOLD_POUR_RUNS = (
     f"{_HOLD_POUR} --checkpoint results/policies/pour/diffusion "
@@ -103,9 +95,6 @@ _HOLD_POUR_RUNS = (
     f"{_HOLD_POUR} --policy results/policies/pour/diffusion",
 )
 HOLD = {
-    "case1_vision": (_HOLD_VISION, None),
-    "case2_vision": (_HOLD_VISION, None),
-    "case3_vision": (_HOLD_VISION, None),
     "pour_franka": _HOLD_POUR_RUNS,
     "pour_kuka": _HOLD_POUR_RUNS,
 }

@@ -22,6 +22,14 @@ import shutil
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# XLA's CPU backend without LLVM's optimization passes, for the suite's process and the
+# subprocesses it starts (unless XLA_FLAGS already names the option): the suite compiles
+# hundreds of programs and runs each for a few steps, so the compiles dominate. On 2 cores
+# this took test_mjx_batch from 59 to 50 s and the per-kind sweep test from 251 to 193 s.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    ).strip()
 _SESSION_CACHE = None  # the folder this process made, removed when its session ends
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # a plain run, or the xdist controller
     _SESSION_CACHE = tempfile.mkdtemp(prefix="dpadapt-jax-cache-")

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import F32_ROUNDOFF
 from mujoco import mjx
 
 from envs import cameras
@@ -351,7 +352,13 @@ def test_vmap_over_a_batch_of_grippers_equals_unbatched_renders():
         grip = []
         for i, m in enumerate(models):
             one_depth, one_geom = _render(spec, m, _data(m))
-            np.testing.assert_allclose(depth[i], one_depth, atol=1e-6)
+            # Two compiled programs (vmapped and single) may round differently: a depth goes
+            # through the kinematics and the ray's chain, some 128 rounded operations each
+            # off by <= u of a depth below `far` (as test_vision's clouds). Measured: 20 of
+            # 7,056 depths off by up to 5.0e-6 m with the suite's CPU flags. The hit geom is
+            # exact.
+            tol = 128 * F32_ROUNDOFF * spec.far
+            np.testing.assert_allclose(depth[i], one_depth, atol=tol)
             np.testing.assert_array_equal(geom[i], one_geom)
             body = np.where(one_geom >= 0, m.geom_bodyid[np.maximum(one_geom, 0)], -1)
             grip.append(np.isin(body, _gripper_bodies(m)))

@@ -21,8 +21,9 @@
 # sweeps) makes each sweep write its cells batch by batch and bounds its memory: six programs
 # at 900 and 1,024 filled an H100's 80 GB (a point-cloud batch of 1,024 asked for 16 GB at
 # once), and pour's first batch of 900 had not ended after 7 minutes among them.
-# Job p resumes from the cells in results/sweeps/partial/ (pour's first 9 of 27 and 9 of 18,
-# one H200 at git 68e2c71), copied into ROOT/p/out unless a newer file is there.
+# Job p resumes from the cells in results/sweeps/partial/ (those run so far, on an H200 and on
+# CPU; results/README.md lists them), copied into ROOT/p/out unless a file of that name is
+# already there.
 # EPISODES (100) and SWEEP_EPISODES shrink a rehearsal; CUBIC_JOBS ("c p v") picks the jobs
 # to start and wait on.
 set -euo pipefail
@@ -48,8 +49,8 @@ if [[ " $jobs " == *" c "* ]]; then
     bash "$here/tasks_gpu.sh" flip "$root/c" "$root/c/out"
 fi
 if [[ " $jobs " == *" p "* ]]; then
-  # The cells an earlier session brought back (results/sweeps/partial/) seed the sweeps,
-  # which resume from them; a file already under ROOT/p/out is newer and stays.
+  # The cells run so far (results/sweeps/partial/) seed the sweeps, which resume from them;
+  # a file already under ROOT/p/out holds at least those cells (a rerun of this job) and stays.
   mkdir -p "$root/p/out"
   for f in results/sweeps/partial/pour_*_cubic.csv results/sweeps/partial/pour_*_cubic.json; do
     if [ -e "$f" ] && [ ! -e "$root/p/out/$(basename "$f")" ]; then cp "$f" "$root/p/out/"; fi

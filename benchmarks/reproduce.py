@@ -83,21 +83,12 @@ EXPERIMENTS = {  # name -> (sweep arguments, trajectory figure arguments or None
 }
 
 
-# The experiments whose runs with today's task defaults (cubic servos; pour's pot sideways)
-# are not yet shipped: their commands add the earlier defaults and the policies trained on
-# those demonstrations (sweep arguments, figure arguments), so that each still reproduces its
-# shipped record (results/README.md, "The cubic default"). EXPERIMENTS holds the arguments
-# with today's defaults.
-_HOLD_POUR = "--option servo=hold --option object_yaw=0"
-_HOLD_POUR_RUNS = (
-    f"{_HOLD_POUR} --checkpoint results/policies/pour/diffusion "
-    "--bc-checkpoint results/policies/pour/bc",
-    f"{_HOLD_POUR} --policy results/policies/pour/diffusion",
-)
-HOLD = {
-    "pour_franka": _HOLD_POUR_RUNS,
-    "pour_kuka": _HOLD_POUR_RUNS,
-}
+# The experiments whose shipped record was run with earlier task defaults than today's: their
+# commands add those defaults and the policies trained under them (sweep arguments, figure
+# arguments), so that each still reproduces its shipped record. None today: every record runs
+# the cubic servos (and pour's pot sideways) with the default policies
+# (results/README.md, "The cubic default"); the earlier runs are kept as `<name>_hold.*`.
+HOLD: dict[str, tuple[str, str]] = {}
 
 
 def commands(name: str, episodes: int, seed: int, out_dir: Path) -> list[list[str]]:

@@ -245,5 +245,13 @@ def stack_switches(switches: Sequence[MethodSwitch]) -> MethodSwitch:
 
 
 def mixed_batch(methods: Sequence[str], num_inference_steps: int, **kwargs: Any) -> MethodSwitch:
-    """[B] switches of the named diffusion methods (one per episode)."""
-    return stack_switches([method_switch(m, num_inference_steps, **kwargs) for m in methods])
+    """[B] switches of the named diffusion methods (one per episode).
+
+    Each distinct method's switch is made once and the batch gathers from them by index, so
+    the cost does not grow with B: stacking B switches is one XLA op of B operands, whose
+    compile alone took minutes at B = 16,384.
+    """
+    names = list(dict.fromkeys(methods))
+    index = jnp.asarray([names.index(m) for m in methods], jnp.int32)
+    table = stack_switches([method_switch(m, num_inference_steps, **kwargs) for m in names])
+    return jax.tree_util.tree_map(lambda x: x[index], table)

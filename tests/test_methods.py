@@ -144,6 +144,18 @@ def test_registry_rows_and_errors():
         me.method_switch("dp_ap", K, k_proj=11)
 
 
+def test_mixed_batch_is_each_episodes_own_switch_in_order():
+    names = ["dp_ap", "dp", "dp_guided", "dp_ap", "dp_ap_all", "dp", "dp_ap"]
+    mixed = me.mixed_batch(names, K, k_proj=3, guide_scale=0.5)
+    own = me.stack_switches([me.method_switch(n, K, k_proj=3, guide_scale=0.5) for n in names])
+    leaves = zip(jax.tree_util.tree_leaves(mixed), jax.tree_util.tree_leaves(own), strict=True)
+    for got, want in leaves:
+        assert got.shape == want.shape and got.dtype == want.dtype
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    with pytest.raises(ValueError, match="oracle"):
+        me.mixed_batch(["dp", "oracle"], K)
+
+
 def test_layout_matches_the_tasks():
     layout = ObsLayout()
     assert layout.flange_pos == task_base.OBS_FLANGE_POS.start

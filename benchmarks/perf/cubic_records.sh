@@ -21,9 +21,9 @@
 # sweeps) makes each sweep write its cells batch by batch and bounds its memory: six programs
 # at 900 and 1,024 filled an H100's 80 GB (a point-cloud batch of 1,024 asked for 16 GB at
 # once), and pour's first batch of 900 had not ended after 7 minutes among them.
-# Job p resumes from the cells in results/sweeps/partial/ (those run so far, on an H200 and on
-# CPU; results/README.md lists them), copied into ROOT/p/out unless a file of that name is
-# already there.
+# Job p resumes from any pour cells under results/sweeps/partial/ (a record filled across
+# sessions, as pour's shipped one was), copied into ROOT/p/out unless a file of that name is
+# already there; with none, it runs every cell.
 # EPISODES (100) and SWEEP_EPISODES shrink a rehearsal; CUBIC_JOBS ("c p v") picks the jobs
 # to start and wait on.
 set -euo pipefail
@@ -49,8 +49,9 @@ if [[ " $jobs " == *" c "* ]]; then
     bash "$here/tasks_gpu.sh" flip "$root/c" "$root/c/out"
 fi
 if [[ " $jobs " == *" p "* ]]; then
-  # The cells run so far (results/sweeps/partial/) seed the sweeps, which resume from them;
-  # a file already under ROOT/p/out holds at least those cells (a rerun of this job) and stays.
+  # Cells run earlier (results/sweeps/partial/, if any) seed the sweeps, which resume from
+  # them; a file already under ROOT/p/out holds at least those cells (a rerun of this job) and
+  # stays.
   mkdir -p "$root/p/out"
   for f in results/sweeps/partial/pour_*_cubic.csv results/sweeps/partial/pour_*_cubic.json; do
     if [ -e "$f" ] && [ ! -e "$root/p/out/$(basename "$f")" ]; then cp "$f" "$root/p/out/"; fi

@@ -17,7 +17,8 @@
 # Each part is capped (and the whole stage by LIMIT seconds): its cap is 1.5 x what it took
 # last time on this card + 60 s (`benchmarks/perf/part_walls.py`, results/perf/part_walls.json),
 # else the default below (set from the H200 record of issue 30: physics at 16,384 envs took
-# 133 s at one repeat, the loop at 16,384 printed nothing in 480 s). Each finished part's wall time goes to OUTDIR/r/walls.json; fold it
+# 133 s at one repeat; the loop at 16,384 printed nothing in 480 s, its setup then stacking
+# 16,384 method switches one by one, which `methods.mixed_batch` no longer does). Each finished part's wall time goes to OUTDIR/r/walls.json; fold it
 # into the record with `python -m benchmarks.perf.part_walls merge OUTDIR/r/walls.json`.
 # Under benchmarks/perf/detached.sh a stage outlives one call: give it LIMIT=3600 or so.
 # Its log and JSON go to

@@ -26,10 +26,12 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # subprocesses it starts (unless XLA_FLAGS already names the option): the suite compiles
 # hundreds of programs and runs each for a few steps, so the compiles dominate. On 2 cores
 # this took test_mjx_batch from 59 to 50 s and the per-kind sweep test from 251 to 193 s.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-    ).strip()
+# Training is the exception (hundreds of steps of one program): `run_time_env` gives its
+# subprocesses the backend's own optimization back.
+_NO_OPT = "--xla_backend_optimization_level=0"
+_OWN_OPT_LEVEL = "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "")
+if _OWN_OPT_LEVEL:
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _NO_OPT).strip()
 _SESSION_CACHE = None  # the folder this process made, removed when its session ends
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # a plain run, or the xdist controller
     _SESSION_CACHE = tempfile.mkdtemp(prefix="dpadapt-jax-cache-")
@@ -92,6 +94,20 @@ F32_ROUNDOFF = 2.0**-24
 def positive(value) -> bool:
     """A finite, positive int or float (a measured rate or time in a written record)."""
     return isinstance(value, int | float) and math.isfinite(value) and value > 0
+
+
+def run_time_env(tag: str) -> dict[str, str]:
+    """The environment of a subprocess whose time is run time, not compiles (a training run):
+    XLA's optimization passes as the backend sets them (the flag this suite added is dropped;
+    one that XLA_FLAGS named before the suite started stays), and a compilation cache folder
+    ``tag`` of its own inside this process's (other flags, other programs). On 2 cores
+    tests/test_train.py took 445 s with its training in-process without the passes and 112 s
+    with them."""
+    env = dict(os.environ)
+    if _OWN_OPT_LEVEL:
+        env["XLA_FLAGS"] = " ".join(f for f in env["XLA_FLAGS"].split() if f != _NO_OPT)
+    env["JAX_COMPILATION_CACHE_DIR"] = os.path.join(env["JAX_COMPILATION_CACHE_DIR"], tag)
+    return env
 
 
 def run_main(argv):

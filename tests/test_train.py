@@ -3,11 +3,14 @@
 import hashlib
 import json
 import shutil
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import run_time_env
 
 from dpadapt_jax import checkpoint
 from dpadapt_jax import normalizer as nz
@@ -19,7 +22,7 @@ from dpadapt_jax.data import (
     window_indices,
 )
 from dpadapt_jax.policy import executed_actions, predict_action, sample_normalized_chunk
-from dpadapt_jax.train import read_log, train
+from dpadapt_jax.train import make_train_state, read_log, train
 
 OBS, ACTION, ENDS, META = two_mode_line_dataset()
 DIFFUSION = policy_config("tiny", obs_dim=OBS.shape[1], action_dim=ACTION.shape[1])
@@ -40,10 +43,38 @@ def dataset_dir(tmp_path_factory):
     return save_dataset(tmp_path_factory.mktemp("data") / "lines", OBS, ACTION, ENDS, META)
 
 
+# `train` in a subprocess with XLA's optimization passes on (`conftest.run_time_env`): a
+# training run is hundreds of steps of one program, the case the suite's unoptimized backend
+# makes slow. Both runs of the resume test go through it, so they compare one backend's bits.
+_TRAIN_IN_SUBPROCESS = """
+import json, sys
+from dpadapt_jax.config import PolicyConfig, TrainConfig
+from dpadapt_jax.train import train
+policy, run, data, out = sys.argv[1:]
+train(PolicyConfig.from_dict(json.loads(policy)), TrainConfig.from_dict(json.loads(run)),
+      data, out, progress=False)
+"""
+
+
+def train_in_subprocess(policy_config, train_config, data_dir, out):
+    """`train(...)` in a subprocess; the final TrainState, restored from its checkpoint."""
+    argv = [json.dumps(policy_config.to_dict()), json.dumps(train_config.to_dict())]
+    done = subprocess.run(
+        [sys.executable, "-c", _TRAIN_IN_SUBPROCESS, *argv, str(data_dir), str(out)],
+        env=run_time_env("train"),
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    target = make_train_state(policy_config, train_config)
+    state, _, _ = checkpoint.restore(out, target, policy_config, train_config)
+    return state
+
+
 @pytest.fixture(scope="module")
 def diffusion_run(dataset_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "diffusion"
-    return out, train(DIFFUSION, TRAIN, dataset_dir, out, progress=False)
+    return out, train_in_subprocess(DIFFUSION, TRAIN, dataset_dir, out)
 
 
 def test_configs_validate_naming_the_field_and_presets_are_named():
@@ -181,7 +212,7 @@ def test_resume_from_mid_checkpoint_equals_uninterrupted_run(diffusion_run, data
     with open(out / "log.jsonl", "a") as f:
         f.write('{"step": 999, "loss"')
     assert checkpoint.latest_step(out) == half
-    resumed = train(DIFFUSION, TRAIN, dataset_dir, out, progress=False)  # a fresh call
+    resumed = train_in_subprocess(DIFFUSION, TRAIN, dataset_dir, out)  # a fresh process
     assert int(resumed.step) == int(full.step) == TRAIN.total_steps
     jax.tree.map(np.testing.assert_array_equal, resumed, full)  # bit-exact, optimizer included
 

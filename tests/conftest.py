@@ -28,10 +28,14 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # this took test_mjx_batch from 59 to 50 s and the per-kind sweep test from 251 to 193 s.
 # Training is the exception (hundreds of steps of one program): `run_time_env` gives its
 # subprocesses the backend's own optimization back.
+# The xdist workers inherit the controller's XLA_FLAGS, flag included: the marker variable
+# tells them (and `run_time_env`) that the suite added it.
 _NO_OPT = "--xla_backend_optimization_level=0"
-_OWN_OPT_LEVEL = "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "")
-if _OWN_OPT_LEVEL:
+_ADDED = "DPADAPT_TESTS_ADDED_OPT_LEVEL"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _NO_OPT).strip()
+    os.environ[_ADDED] = "1"
+_OWN_OPT_LEVEL = os.environ.get(_ADDED) == "1"
 _SESSION_CACHE = None  # the folder this process made, removed when its session ends
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # a plain run, or the xdist controller
     _SESSION_CACHE = tempfile.mkdtemp(prefix="dpadapt-jax-cache-")
@@ -106,6 +110,7 @@ def run_time_env(tag: str) -> dict[str, str]:
     env = dict(os.environ)
     if _OWN_OPT_LEVEL:
         env["XLA_FLAGS"] = " ".join(f for f in env["XLA_FLAGS"].split() if f != _NO_OPT)
+        del env[_ADDED]
     env["JAX_COMPILATION_CACHE_DIR"] = os.path.join(env["JAX_COMPILATION_CACHE_DIR"], tag)
     return env
 

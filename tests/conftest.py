@@ -105,8 +105,8 @@ def run_time_env(tag: str) -> dict[str, str]:
     XLA's optimization passes as the backend sets them (the flag this suite added is dropped;
     one that XLA_FLAGS named before the suite started stays), and a compilation cache folder
     ``tag`` of its own inside this process's (other flags, other programs). On 2 cores
-    tests/test_train.py took 445 s with its training in-process without the passes and 112 s
-    with them."""
+    tests/test_train.py took 445 s with its training in-process without the passes and 130 s
+    with it in such a subprocess."""
     env = dict(os.environ)
     if _OWN_OPT_LEVEL:
         env["XLA_FLAGS"] = " ".join(f for f in env["XLA_FLAGS"].split() if f != _NO_OPT)

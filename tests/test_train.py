@@ -64,6 +64,7 @@ def train_in_subprocess(policy_config, train_config, data_dir, out):
         env=run_time_env("train"),
         capture_output=True,
         text=True,
+        timeout=600,
     )
     assert done.returncode == 0, done.stderr[-3000:]
     target = make_train_state(policy_config, train_config)

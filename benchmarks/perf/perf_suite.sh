@@ -4,26 +4,25 @@
 #   LIMIT=560 [BACKEND=jax|warp] bash benchmarks/perf/perf_suite.sh A|B|C OUTDIR
 #
 # BACKEND (jax, the default, or warp: MJX-Warp, which needs warp-lang) steps every MJX part;
-# with warp the parts' names (and so their walls and caps) end in _warp, and stage A on an
-# H100 measures the whole record at 16,384 envs as on other cards (the H100 record it would
-# merge into is the JAX backend's).
-# A: the full loop at 16,384 envs (on an H100 merged into a copy of the H100 record; on other
-#    cards with the sequential and threaded references and physics at the same batch), then
-#    the case-1 sweep (H100) or physics with XLA's triton GEMM flag (other cards).
-# B: the sweep or the triton flag (whichever A did not run), physics with the edge-capsule
-#    pads, the roofline on the card (JAX backend only).
+# with warp the parts' names (and so their walls and caps) end in _warp.
+# A: issue 30's targets in one record (OUTDIR/r/dev.json): the full loop at 16,384 envs with
+#    the sequential and threaded references, physics at the same batch, the case-1 sweep.
+# B: physics with XLA's triton GEMM flag (JAX only: the flag tunes XLA's GEMMs, and Warp's
+#    physics has none), physics with the edge-capsule pads, the roofline (JAX only).
 # C: the replay of the loop's actions at 4,096, physics at 256, 1,024 and 4,096 (the plot).
+# BATCH (default 16384) is the batch of A's loop and physics and of B's triton and edge parts:
+# smaller for a CPU rehearsal of the script.
 #
 # Each part is capped (and the whole stage by LIMIT seconds): its cap is 1.5 x what it took
 # last time on this card + 60 s (`benchmarks/perf/part_walls.py`, results/perf/part_walls.json),
 # else the default below (set from the H200 record of issue 30: physics at 16,384 envs took
 # 133 s at one repeat; the loop at 16,384 printed nothing in 480 s, its setup then stacking
-# 16,384 method switches one by one, which `methods.mixed_batch` no longer does). Each finished part's wall time goes to OUTDIR/r/walls.json; fold it
-# into the record with `python -m benchmarks.perf.part_walls merge OUTDIR/r/walls.json`.
-# Under benchmarks/perf/detached.sh a stage outlives one call: give it LIMIT=3600 or so.
-# Its log and JSON go to
-# OUTDIR/r/ and OUTDIR/perf.tgz is repacked after each part, so a stage cut short keeps
-# what finished. A part that fails, runs past its cap or is skipped for lack of time makes
+# 16,384 method switches one by one, which `methods.mixed_batch` no longer does). Each
+# finished part's wall time goes to OUTDIR/r/walls.json; fold it into the record with
+# `python -m benchmarks.perf.part_walls merge OUTDIR/r/walls.json`. Under
+# benchmarks/perf/detached.sh a stage outlives one call: give it LIMIT=3600 or so. Its log and
+# JSON go to OUTDIR/r/ and OUTDIR/perf.tgz is repacked after each part, so a stage cut short
+# keeps what finished. A part that fails, runs past its cap or is skipped for lack of time makes
 # the stage exit 1 (its log or skipped.txt says why); the later parts still run.
 set -u
 export PYTHONUNBUFFERED=1
@@ -36,6 +35,9 @@ BACKEND=${BACKEND:-jax}
 [[ $BACKEND == jax || $BACKEND == warp ]] ||
   { echo "perf_suite.sh: BACKEND=$BACKEND: allowed jax or warp" >&2; exit 2; }
 SFX=""; [[ $BACKEND == warp ]] && SFX=_warp
+BATCH=${BATCH:-16384}
+[[ $BATCH =~ ^[0-9]+$ ]] && ((BATCH >= 1 && BATCH <= 1048576)) ||
+  { echo "perf_suite.sh: BATCH=$BATCH: allowed an integer in [1, 1048576] (envs)" >&2; exit 2; }
 START=$(date +%s)
 R=$OUTDIR/r; mkdir -p "$R"
 { nvidia-smi --query-gpu=name,clocks.sm,clocks.mem,memory.total --format=csv
@@ -68,27 +70,19 @@ part() {  # part NAME DEFAULT_CAP_S CMD...  (NAME gets the backend's suffix)
   pack
 }
 TP="python3 -m benchmarks.perf.throughput --backend $BACKEND"
-sweep() { part sweep 330 $TP --parts sweep --out "$R/sweep.json"; }
-triton() {
-  XLA_FLAGS=--xla_gpu_triton_gemm_any=true part triton16k 240 $TP --batch 16384 \
-    --parts physics --repeats 2 --out "$R/physics_box_triton.json"
-}
 case $STAGE in
 A)
-  if [[ $CARD == *H100* && $BACKEND == jax ]]; then
-    cp results/perf/nvidia-h100-80gb-hbm3.json "$R/dev.json"
-    part loop16k 560 $TP --batch 16384 --parts loop --repeats 1 --out "$R/dev.json" --merge
-    sweep
-  else
-    part loop16k 600 $TP --batch 16384 --parts loop,sequential,threaded \
-      --sequential-episodes 1 --repeats 1 --out "$R/dev.json"
-    part physics16k 240 $TP --batch 16384 --parts physics --repeats 2 --out "$R/dev.json" --merge
-    triton
-  fi
+  part loop16k 600 $TP --batch "$BATCH" --parts loop,sequential,threaded \
+    --sequential-episodes 1 --repeats 1 --out "$R/dev.json"
+  part physics16k 240 $TP --batch "$BATCH" --parts physics --repeats 2 --out "$R/dev.json" --merge
+  part sweep 330 $TP --parts sweep --out "$R/dev.json" --merge
   ;;
 B)
-  if [[ $CARD == *H100* && $BACKEND == jax ]]; then triton; else sweep; fi
-  part edge16k 240 $TP --batch 16384 --parts physics --repeats 2 --pad-contact edge \
+  if [[ $BACKEND == jax ]]; then
+    XLA_FLAGS=--xla_gpu_triton_gemm_any=true part triton16k 240 $TP --batch "$BATCH" \
+      --parts physics --repeats 2 --out "$R/physics_box_triton.json"
+  fi
+  part edge16k 240 $TP --batch "$BATCH" --parts physics --repeats 2 --pad-contact edge \
     --out "$R/physics_edge.json"
   # the roofline counts the JAX backend's step: it has nothing to say of Warp's
   [[ $BACKEND == jax ]] && part roofline 120 python3 -m benchmarks.perf.roofline --out "$R/roofline.json"

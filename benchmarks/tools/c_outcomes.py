@@ -44,12 +44,13 @@ from benchmarks.common import OneLineParser, check_output_file, fail, git_sha
 from dpadapt_jax.files import write_json
 
 PROG = "benchmarks.tools.c_outcomes"
-DEFAULT_OUT = "out/c_outcomes_pick_place_g0_{method}.json"
+DEFAULT_OUT = "out/c_outcomes_pick_place_{gripper}_{method}.json"
 
 
 def _parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--method", default="dp", help="a state method row (dp, dp_ap, ...)")
+    p.add_argument("--gripper", default="G0", help="one of the catalogue's G0-G5")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--policy", default=None, help="exported policy (default: the shipped one)")
@@ -91,12 +92,17 @@ def pad_forces(s, d) -> tuple[float, float]:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
+    from benchmarks.perf import throughput as tp
     from dpadapt_jax import methods as me
     from envs.checks import check_range
 
     try:
         check_range("--episodes", args.episodes, 1, 10_000)
         check_range("--seed", args.seed, 0, 2**31 - 1)
+        if args.gripper not in tp.CATALOGUE:
+            raise ValueError(
+                f"--gripper {args.gripper!r}: allowed one of {', '.join(tp.CATALOGUE)}"
+            )
         check_range("--iterations", args.iterations, 1, 10_000)
         check_range("--ls-iterations", args.ls_iterations, 1, 10_000)
         if args.method not in me.DIFFUSION_METHODS:
@@ -104,9 +110,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"--method {args.method!r}: allowed a state method, one of "
                 f"{', '.join(me.DIFFUSION_METHODS)}"
             )
-        out = args.out or DEFAULT_OUT.format(method=args.method)
+        out = args.out or DEFAULT_OUT.format(method=args.method, gripper=args.gripper.lower())
         check_output_file("--out", Path(out))
-        from benchmarks.perf import throughput as tp
 
         targv = ["--parts", "sequential", "--sequential-episodes", str(args.episodes)]
         targv += ["--seed", str(args.seed)]
@@ -123,10 +128,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from benchmarks.perf import cpu_reference as ref
     from envs.tasks import outcomes as oc
+    from envs.tasks import pick_place as pp
     from envs.tasks.base import OBS_FLANGE_Z
 
     bench = tp.Bench(plan)
-    env = bench.env_g0
+    env = bench.env((args.gripper,))
     config, params, normalizer, label = bench.policy()
     single, _ = bench.predict()
     to, ta = config.n_obs_steps, config.n_action_steps
@@ -135,7 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     model.opt.iterations, model.opt.ls_iterations = args.iterations, args.ls_iterations
     scene = ref.Scene(env, model, 0)
     switch = bench.switch(args.method)
-    context = tp._first(bench.contexts(np.zeros(1, np.int32)))
+    index = tp.CATALOGUE.index(args.gripper)
+    context = tp._first(bench.contexts(np.full(1, index, np.int32)))
+    rest_z = env.config.platform_h + pp.OBJECT_FACTS[env.config.object][0]
     width = env.grasp_width
     steps = bench.episode_steps
     pos, yaw, keys = bench.starts(env, 0, args.episodes)
@@ -190,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
                 lifted_step=lifted,
                 final_object_pos=final,
                 final_rise=float(final[2] - z0),
+                placed=bool(abs(final[2] - rest_z) <= pp.PLACE_Z_TOL),
                 finite=bool(np.all(np.isfinite(d.qpos))),
             )
         )
@@ -202,13 +211,16 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t_start
     # a miss decides an episode only if it comes before the lift, as in the compiled loop
     miss_first = [
-        r for r in rows if r["missed_step"] is not None
+        r
+        for r in rows
+        if r["missed_step"] is not None
         and (r["lifted_step"] is None or r["missed_step"] < r["lifted_step"])
     ]
     summary = dict(
         episodes=len(rows),
         missed_before_lift=len(miss_first),
         lifted=sum(r["lifted_step"] is not None for r in rows),
+        placed=sum(r["placed"] for r in rows),
         non_finite=sum(not r["finite"] for r in rows),
         missed_episodes=[r["episode"] for r in miss_first],
     )
@@ -219,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
             command="python -m " + PROG + " " + " ".join(sys.argv[1:] if argv is None else argv),
             task="pick_place",
             robot="franka",
-            gripper="G0",
+            gripper=args.gripper,
             method=args.method,
             policy=label,
             seed=args.seed,
@@ -238,8 +250,9 @@ def main(argv: list[str] | None = None) -> int:
         ),
     )
     print(
-        f"{args.method} G0, {len(rows)} episodes in C MuJoCo: lifted {summary['lifted']}, "
-        f"missed before a lift {summary['missed_before_lift']} ({wall:.0f} s); wrote {out}",
+        f"{args.method} {args.gripper}, {len(rows)} episodes in C MuJoCo: lifted "
+        f"{summary['lifted']}, missed before a lift {summary['missed_before_lift']}, ended at "
+        f"the platform's resting height {summary['placed']} ({wall:.0f} s); wrote {out}",
         flush=True,
     )
     return 0

@@ -145,3 +145,33 @@ def test_cubic_servos_match_c_mujoco(kuka_pour):
         obs = ref.replay(scene, mujoco.MjData(scene.model), pos, yaw, actions[b, :24])
         np.testing.assert_allclose(obs[0], obs_mjx[b, 0], atol=1e-5)
         np.testing.assert_allclose(obs[1:], obs_mjx[b, 1:24], atol=1e-3)
+
+
+def test_the_batched_peer_servos_are_the_single_episode_ones(kuka_pour):
+    """`cpu_reference.servo_batch` (the threaded peer's servos, B episodes a call) gives each
+    episode the controls and joint references of `cpu_reference.step`, one episode at a time:
+    the same states after 6 control steps of the expert's actions, to the bit."""
+    env, out, rngs = kuka_pour
+    actions = np.asarray(out.trace["action"])[:, :6].astype(np.float64)
+    scenes = [ref.Scene(env, env.mj_models[b], b) for b in range(2)]
+    starts = [env.sample_object(rngs[b]) for b in range(2)]
+    one = [mujoco.MjData(s.model) for s in scenes]
+    many = [mujoco.MjData(s.model) for s in scenes]
+    targets = [ref.reset(s, d, *start) for s, d, start in zip(scenes, one, starts, strict=True)]
+    batch = ref.stack_targets(
+        [ref.reset(s, d, *start) for s, d, start in zip(scenes, many, starts, strict=True)]
+    )
+    for t in range(actions.shape[1]):
+        targets = [
+            ref.step(s, d, tgt, actions[b, t])
+            for b, (s, d, tgt) in enumerate(zip(scenes, one, targets, strict=True))
+        ]
+        arm = ref.arm_state(scenes, many)
+        ctrl, batch = ref.control(scenes, arm, batch, actions[:, t, :6], actions[:, t, 6])
+        ctrls, batch = ref.servo_batch(scenes, batch, ctrl)
+        assert ctrls.shape == (2, env.n_substeps, scenes[0].model.nu)
+        for s, d, rows in zip(scenes, many, ctrls, strict=True):
+            ref.substeps(s, d, rows)
+    for b in range(2):
+        np.testing.assert_array_equal(many[b].qpos, one[b].qpos)
+        np.testing.assert_array_equal(batch.q_ref[b], targets[b].q_ref[0])

@@ -243,6 +243,31 @@ def servo_controls(s: Scene, target: Target, ctrl: np.ndarray) -> tuple[np.ndarr
     return ctrls, Target(target.pos, target.rot, q1[None], v1[None])
 
 
+def stack_targets(targets: list[Target]) -> Target:
+    """One `Target` of B episodes from B single-episode ones (as `reset` returns them)."""
+
+    def cat(name):
+        rows = [getattr(t, name) for t in targets]
+        return None if rows[0] is None else np.concatenate(rows)
+
+    return Target(cat("pos"), cat("rot"), cat("q_ref"), cat("v_ref"))
+
+
+def servo_batch(
+    scenes: list[Scene], target: Target, ctrl: np.ndarray
+) -> tuple[np.ndarray, Target]:
+    """The servos' controls of B episodes over one period: ctrl [B, n_substeps, nu] (the
+    period's controls held for ``hold``, `servo_controls` per episode for ``cubic``) and the
+    target with the new joint references."""
+    n = scenes[0].n_substeps
+    if scenes[0].config.servo != "cubic":
+        return np.repeat(ctrl[:, None], n, axis=1), target
+    rows = [servo_controls(s, target[b : b + 1], ctrl[b]) for b, s in enumerate(scenes)]
+    ctrls = np.stack([c for c, _ in rows])
+    new = stack_targets([t for _, t in rows])
+    return ctrls, Target(target.pos, target.rot, new.q_ref, new.v_ref)
+
+
 def _flange_ik(s: Scene, d: mujoco.MjData, goal: Target, iterations: int = 40) -> None:
     """`envs.tasks.base.solve_flange_ik`: kinematic DLS steps of the controller to ``goal``."""
     ids = s.ids

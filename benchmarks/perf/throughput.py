@@ -852,7 +852,7 @@ def part_replay(bench: Bench, record: dict) -> None:
             physics = row["replay_physics_steady_s"] * t_steps / steps
             row["breakdown"] = _breakdown(row, n_chunks, physics, "replay")
         bound = ""
-        if plan.exhaustive_solver:
+        if "_all_iterations" in envs_by_solver:  # the JAX backend's solver only
             bound = (
                 f" (every solver iteration: "
                 f"{row['replay_physics_all_iterations_env_steps_per_s']:,.0f} / "
@@ -922,8 +922,11 @@ def part_sequential(bench: Bench, record: dict) -> None:
                 t_policy += time.perf_counter() - tp
             a = actions[t % ta].astype(np.float64)[None]
             ctrl, target = ref.control([scene], arm, target, a[:, :6], a[:, 6])
+            ctrl = ctrl[0]
+            if scene.config.servo == "cubic":  # one reference row per substep
+                ctrl, target = ref.servo_controls(scene, target, ctrl)
             tp = time.perf_counter()
-            ref.substeps(scene, d, ctrl[0])
+            ref.substeps(scene, d, ctrl)
             t_physics += time.perf_counter() - tp
         wall = time.perf_counter() - t0
         return dict(wall_s=wall, policy_s=t_policy, physics_s=t_physics)
@@ -1006,13 +1009,12 @@ def part_threaded(bench: Bench, record: dict) -> None:
         t0 = time.perf_counter()
         state = np.empty((batch, nstate))
         out = np.empty((batch, env.n_substeps, nstate))
-        tpos, trot = np.empty((batch, 3)), np.empty((batch, 3, 3))
+        starts = []
         for b in range(batch):
             d = scratch[configs[b]]
-            tgt = ref.reset(scenes[b], d, pos[b], yaw[b])
-            tpos[b], trot[b] = tgt.pos[0], tgt.rot[0]
+            starts.append(ref.reset(scenes[b], d, pos[b], yaw[b]))
             mujoco.mj_getState(models[b], d, state[b], spec)
-        target = ref.Target(tpos, trot)
+        target = ref.stack_targets(starts)
         history = actions = None
         for t in range(steps):
             rows = []
@@ -1048,8 +1050,9 @@ def part_threaded(bench: Bench, record: dict) -> None:
                 t_policy += time.perf_counter() - tp
             a = actions[:, t % ta]
             ctrl, target = ref.control(scenes, arm, target, a[:, :6], a[:, 6])
+            ctrl, target = ref.servo_batch(scenes, target, ctrl)
             tp = time.perf_counter()
-            pool.rollout(models, datas, state, ctrl[:, None, :], nstep=env.n_substeps, state=out)
+            pool.rollout(models, datas, state, ctrl, nstep=env.n_substeps, state=out)
             t_physics += time.perf_counter() - tp
             state = np.ascontiguousarray(out[:, -1])
         wall = time.perf_counter() - t0

@@ -3,6 +3,7 @@
     python -m benchmarks.tools.diagnose --task pick_place --robot kuka --gripper G5 --method dp_ap \
         [--object block] [--platform-h 0.22] [--episodes 16] [--seed 0] [--policy DIR] \
         [--max-steps N] [--option KEY=VALUE ...] [--out JSON] [--npz NPZ] [--mask-arm]
+        [--solver-iterations N] [--ls-iterations L]
 
 Runs the first ``--episodes`` episodes of a sweep cell (the sweep's keys,
 ``episode_keys(seed, 0, N)``: episode i here is episode i of the sweep's cell) with one
@@ -31,6 +32,9 @@ settings, the rows and a summary (means over successes and over failures); ``--n
 keeps the raw traces (obs, actions, controller targets, qpos; [N, T, ...]). Every argument is
 checked before anything is compiled; a problem prints one line to stderr and exits with
 code 2. Runs on any backend; on CPU keep ``--episodes`` small (a few minutes for 16).
+``--solver-iterations`` / ``--ls-iterations`` replace the scene's constraint-solver iterations
+(5 and 8) with the JAX backend's physics (`benchmarks.perf.throughput.solver_variant`): a
+diagnosis of what the solver does to the cell's outcomes; the record says which it ran.
 
 ``--mask-arm`` (point-cloud rows only) shows the policy clouds without the arm's links
 (``VisionConfig.mask_arm``), whatever it was trained with: a diagnosis of what the links in
@@ -81,6 +85,18 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", default=None, help=f"JSON path (default {DEFAULT_OUT})")
     parser.add_argument("--npz", default=None, help="also write the raw traces here")
     parser.add_argument(
+        "--solver-iterations",
+        type=int,
+        default=None,
+        help="the constraint solver's iterations (the scenes' own: 5; a diagnosis, not a sweep)",
+    )
+    parser.add_argument(
+        "--ls-iterations",
+        type=int,
+        default=None,
+        help="the solver's line-search iterations (the scenes' own: 8)",
+    )
+    parser.add_argument(
         "--mask-arm",
         action="store_true",
         help="point-cloud rows: clouds without the arm's links, whatever the policy trained on",
@@ -111,6 +127,12 @@ def validate(args: argparse.Namespace) -> dict:
     if obj not in objects:
         raise ValueError(f"--object {obj!r} for task {args.task}: allowed {', '.join(objects)}")
     check_range("--episodes", args.episodes, 1, None, integer=True)
+    for flag, value in (
+        ("--solver-iterations", args.solver_iterations),
+        ("--ls-iterations", args.ls_iterations),
+    ):
+        if value is not None:
+            check_range(flag, value, 1, 100, integer=True)
     options = task_options(args.task, obj, platform_h=args.platform_h, max_steps=args.max_steps)
     extra = parse_task_options("--option", args.option, ("object", "platform_h", "max_steps"))
     try:
@@ -161,6 +183,12 @@ def run_cell(args: argparse.Namespace, plan: dict) -> dict:
     from envs.unroll import episode_keys, episode_keys_split
 
     env = envs.load(args.task, robot=args.robot, gripper=[args.gripper], config=plan["config"])
+    if args.solver_iterations is not None or args.ls_iterations is not None:
+        from benchmarks.perf.throughput import solver_variant
+
+        env = solver_variant(
+            env, iterations=args.solver_iterations, ls_iterations=args.ls_iterations
+        )
     policy_config, params, normalizer = plan.get("loaded") or checkpoint.load_policy(plan["policy"])
     run = ro.make_rollout(env, [(policy_config, normalizer)], record=ro.RECORDS)
     n = args.episodes
@@ -382,6 +410,8 @@ def main(argv: list[str] | None = None) -> int:
         "policy": str(plan["policy"]),
         "policy_step": plan["meta"].get("exported_from_step"),
         "mask_arm": bool(args.mask_arm),
+        "solver_iterations": int(cell["env"].model.opt.iterations),
+        "ls_iterations": int(cell["env"].model.opt.ls_iterations),
         "object_width": cell["width"],
         "fingertip_offset": gripper.fingertip_offset,
         "units": "m (distances), m per 10 Hz step (speeds)",

@@ -5,7 +5,7 @@
 #   bash benchmarks/perf/warp_gpu.sh physics WORK OUT   # physics part, both backends, 4,096 and
 #                                                       # 16,384 envs, then the edge-capsule pads
 #   bash benchmarks/perf/warp_gpu.sh loop WORK OUT      # the full loop at 16,384 envs with Warp
-#   bash benchmarks/perf/warp_gpu.sh sweep WORK OUT     # Table I cases 1-3, every row, with Warp
+#   bash benchmarks/perf/warp_gpu.sh sweep WORK OUT     # reproduce's experiments (CASES) with Warp
 #   bash benchmarks/perf/warp_gpu.sh contacts WORK OUT  # Warp's contact and row use per phase
 #   bash benchmarks/perf/warp_gpu.sh render WORK OUT    # MuJoCo Warp's depth renderer against the
 #                                                       # JAX ray caster: agreement, frames/s
@@ -19,7 +19,8 @@
 # Every part writes its JSON/CSV into OUT as it finishes; a part that fails is reported and the
 # next one runs. Sizes shrink through the environment for a CPU rehearsal: BATCHES (physics
 # batches, 4096,16384), LOOP_BATCH (16384), EPISODES (case-1 episodes per cell, 100), REPEATS (2),
-# RENDER_BATCHES (1024,4096), CASES (the sweep part's Table I cases, "case1 case2 case3").
+# RENDER_BATCHES (1024,4096), CASES (the sweep part's experiments of
+# benchmarks.reproduce, "case1 case2 case3"; e.g. "push_franka pour_franka pour_kuka").
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 part=$1 work=$2 out=$3
@@ -65,14 +66,17 @@ case "$part" in
       --out "$out/loop_warp.json"
     ;;
   sweep)
-    # Table I's cases with every row, state and point-cloud (`--methods all`), with Warp: the
-    # case-1 sweep's time and the outcomes the JAX backend's shipped records are read against
+    # reproduce's experiments with Warp (Table I's cases with every row, state and point-cloud:
+    # `--methods all`; push and pour with their own rows): the outcomes the JAX backend's
+    # shipped records are read against
     status=0
     for case in $CASES; do
-      # shellcheck disable=SC2046
+      rows=""
+      [[ $case == case[123] ]] && rows="--methods all"
+      # shellcheck disable=SC2046,SC2086
       run "${case}_warp" python -m benchmarks.sweep $(python -c \
         "from benchmarks import reproduce; print(reproduce.EXPERIMENTS['$case'][0])") \
-        --methods all --episodes "$EPISODES" --seed 0 --backend warp --quiet \
+        $rows --episodes "$EPISODES" --seed 0 --backend warp --quiet \
         --out "$out/${case}_warp.csv" || status=1
     done
     exit "$status"

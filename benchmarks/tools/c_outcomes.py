@@ -36,6 +36,7 @@ and exits with code 2.
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 import time
 from pathlib import Path
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     config, params, normalizer, label = bench.policy()
     single, _ = bench.predict()
     to, ta = config.n_obs_steps, config.n_action_steps
-    model = env.mj_models[0]
+    model = copy.deepcopy(env.mj_models[0])  # the loaded env's model stays as it is
     scene_solver = (int(model.opt.iterations), int(model.opt.ls_iterations))
     model.opt.iterations, model.opt.ls_iterations = args.iterations, args.ls_iterations
     scene = ref.Scene(env, model, 0)

@@ -25,6 +25,7 @@ OBJECTS = ("block", "banana")
 TIMESTEP = 0.005  # s
 
 GRIP_GEOMS = ("pad_left", "pad_right", "palm")
+SOLVER_ITERATIONS = 5  # the scenes' default opt.iterations (SceneOptions.solver_iterations)
 PAD_CONTACTS = ("box", "edge")  # SceneOptions.pad_contact; edge geoms: "edge_left/right"
 SURFACE_FRICTION = 0.8  # object <-> table / platform
 
@@ -43,6 +44,10 @@ class SceneOptions:
         box-plane / box-box, 4 contacts a pair) or "edge" (a capsule along the pad's lower
         edge, 2 contacts a pair, cheaper; `PAD_CONTACTS`). The object always touches the
         pad boxes.
+      solver_iterations: the constraint solver's iterations (``opt.iterations``; 5, the
+        default, is what every shipped record ran). At 5 the JAX backend's solver throws the
+        block out of some fast-closing grips that C MuJoCo converged and MJX-Warp hold
+        (`results/README.md`, "Table I with the Warp backend"); 20 holds them.
     """
 
     object: str = "block"
@@ -51,8 +56,10 @@ class SceneOptions:
     platform_xy: tuple[float, float] = (0.50, 0.15)
     cup_xy: tuple[float, float] = (0.55, 0.12)
     pad_contact: str = "box"
+    solver_iterations: int = SOLVER_ITERATIONS
 
     def __post_init__(self):
+        check_range("solver_iterations", self.solver_iterations, 1, 100, integer=True)
         if self.pad_contact not in PAD_CONTACTS:
             raise ValueError(
                 f"pad_contact={self.pad_contact!r} is unknown: allowed {', '.join(PAD_CONTACTS)}"
@@ -139,7 +146,7 @@ def scene_mjcf(
     return f"""
 <mujoco model="{spec.name}_{task}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" iterations="5" ls_iterations="8" integrator="implicitfast"
+  <option timestep="{TIMESTEP}" iterations="{o.solver_iterations}" ls_iterations="8" integrator="implicitfast"
           cone="elliptic" impratio="10">
     <flag eulerdamp="disable"/>
   </option>
@@ -201,7 +208,8 @@ def make_model(
       robot: "franka" | "kuka" or a `RobotSpec`.
       gripper: a catalogue id ("G0".."G6") or a `GripperSpec`.
       task: one of `TASKS`.
-      **options: fields of `SceneOptions` (object, platform_h, object_xy, platform_xy, cup_xy).
+      **options: fields of `SceneOptions` (object, platform_h, object_xy, platform_xy, cup_xy,
+        pad_contact, solver_iterations).
 
     Returns:
       The compiled model; keyframe ``home`` holds the robot's home pose, open fingers and

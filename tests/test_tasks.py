@@ -226,6 +226,19 @@ def test_pad_contact_reaches_the_scene_and_the_collision_geoms(task):
         assert names == [*pads, "palm"]
 
 
+@pytest.mark.parametrize("task", ["pick_place", "push", "pour"])
+def test_solver_iterations_reach_both_models(task):
+    """``solver_iterations`` (5 by default, the shipped records') sets the compiled scene's
+    ``opt.iterations`` and the MJX model's, and is checked with its range."""
+    default = envs.load(task)
+    assert default.config.solver_iterations == 5 and default.mj_models[0].opt.iterations == 5
+    env = envs.load(task, solver_iterations=20)
+    assert env.mj_models[0].opt.iterations == 20 and int(env.model.opt.iterations) == 20
+    assert env.mj_models[0].opt.ls_iterations == 8 and env.signature != default.signature
+    with pytest.raises(ValueError, match=r"solver_iterations=0 is out of range"):
+        envs.tasks.make_config(task, solver_iterations=0)
+
+
 def test_registry_errors_name_the_known_values():
     with pytest.raises(ValueError, match=r"known tasks are \['pick_place', 'pour', 'push'\]"):
         envs.load("stack")

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from envs import props
 from envs.checks import check_range
 from envs.controller import check_servo
-from envs.scene import SceneOptions
+from envs.scene import SOLVER_ITERATIONS, SceneOptions
 from envs.tasks import experts
 from envs.tasks import outcomes as oc
 from envs.tasks.base import SurfaceModel, Task, as_tuple, check_start_pose
@@ -58,6 +58,8 @@ class PickPlaceConfig:
         joints); see `envs.tasks.base.START_POSES`.
       pad_contact: "box" (the pads themselves meet the table and platform) or "edge" (a
         capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
+      solver_iterations: the constraint solver's iterations (5, the default and every shipped
+        record's; `envs.scene.SceneOptions`).
       servo: how the joint servos reach each control tick's targets: "cubic" (the default)
         or "hold" (the default until the cubic servos; `envs.controller.SERVOS`).
     """
@@ -72,6 +74,7 @@ class PickPlaceConfig:
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
     start_pose: str = "tcp"
     pad_contact: str = "box"
+    solver_iterations: int = SOLVER_ITERATIONS
     servo: str = "cubic"
 
     def __post_init__(self):
@@ -91,6 +94,7 @@ class PickPlaceConfig:
             "object_xy": tuple(self.object_xy),
             "platform_xy": tuple(self.platform_xy),
             "pad_contact": self.pad_contact,
+            "solver_iterations": self.solver_iterations,
         }
 
     def replace(self, **changes) -> PickPlaceConfig:

@@ -30,7 +30,7 @@ from envs import physics, props
 from envs.checks import check_range
 from envs.controller import check_servo
 from envs.geometry import tilt_angle
-from envs.scene import SceneOptions
+from envs.scene import SOLVER_ITERATIONS, SceneOptions
 from envs.tasks import experts
 from envs.tasks import outcomes as oc
 from envs.tasks.base import SurfaceModel, Task, as_tuple, check_start_pose
@@ -73,6 +73,8 @@ class PourConfig:
         joints); see `envs.tasks.base.START_POSES`.
       pad_contact: "box" (the pads themselves meet the table and platform) or "edge" (a
         capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
+      solver_iterations: the constraint solver's iterations (5, the default and every shipped
+        record's; `envs.scene.SceneOptions`).
       servo: how the joint servos reach each control tick's targets: "cubic" (the default)
         or "hold" (the default until the cubic servos; `envs.controller.SERVOS`).
       tilt_map: whether the adapting methods map the tool's tilt between grippers by the
@@ -95,6 +97,7 @@ class PourConfig:
     return_height: float = CARRY_HEIGHT
     start_pose: str = "tcp"
     pad_contact: str = "box"
+    solver_iterations: int = SOLVER_ITERATIONS
     servo: str = "cubic"
     tilt_map: bool = True
 
@@ -119,6 +122,7 @@ class PourConfig:
             "object_xy": tuple(self.object_xy),
             "cup_xy": tuple(self.cup_xy),
             "pad_contact": self.pad_contact,
+            "solver_iterations": self.solver_iterations,
         }
 
     def replace(self, **changes) -> PourConfig:

@@ -38,7 +38,7 @@ from mujoco import mjx
 from envs.checks import check_range
 from envs.controller import check_servo, solve_flange_ik
 from envs.geometry import rot_z
-from envs.scene import SceneOptions
+from envs.scene import SOLVER_ITERATIONS, SceneOptions
 from envs.tasks import experts
 from envs.tasks import outcomes as oc
 from envs.tasks.base import START_POSES, Task, as_tuple
@@ -69,6 +69,8 @@ class PushConfig:
         table, jaws open: the expert descends and grasps first); see the module docstring.
       pad_contact: "box" (the pads themselves meet the table) or "edge" (a
         capsule along each pad's lower edge does: fewer contacts); `envs.scene.PAD_CONTACTS`.
+      solver_iterations: the constraint solver's iterations (5, the default and every shipped
+        record's; `envs.scene.SceneOptions`).
       servo: how the joint servos reach each control tick's targets: "cubic" (the default)
         or "hold" (the default until the cubic servos; `envs.controller.SERVOS`).
     """
@@ -83,6 +85,7 @@ class PushConfig:
     collision_force: float = oc.DEFAULT_COLLISION_FORCE
     start_pose: str = "grasped"
     pad_contact: str = "box"
+    solver_iterations: int = SOLVER_ITERATIONS
     servo: str = "cubic"
 
     def __post_init__(self):
@@ -116,6 +119,7 @@ class PushConfig:
             "object": self.object,
             "object_xy": tuple(self.object_xy),
             "pad_contact": self.pad_contact,
+            "solver_iterations": self.solver_iterations,
         }
 
     def replace(self, **changes) -> PushConfig:

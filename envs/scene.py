@@ -146,8 +146,8 @@ def scene_mjcf(
     return f"""
 <mujoco model="{spec.name}_{task}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" iterations="{o.solver_iterations}" ls_iterations="8" integrator="implicitfast"
-          cone="elliptic" impratio="10">
+  <option timestep="{TIMESTEP}" iterations="{o.solver_iterations}" ls_iterations="8"
+          integrator="implicitfast" cone="elliptic" impratio="10">
     <flag eulerdamp="disable"/>
   </option>
   <size memory="4M"/>

@@ -139,6 +139,7 @@ def test_point_cloud_rows_take_their_policy_and_mask_arm_only_changes_the_clouds
         (["--mask-arm"], "--mask-arm goes with a point-cloud method"),
         (["--solver-iterations", "0"], "--solver-iterations"),
         (["--ls-iterations", "101"], "--ls-iterations"),
+        (["--option", "solver_iterations=20"], "give it as --solver-iterations"),
         (["--method", "dp3_ap", "--policy", "results/policies/pick_place/diffusion"], "state"),
         (["--method", "ours", "--policy", "results/policies/pick_place/dp3"], "G*prob"),
     ],

@@ -253,9 +253,7 @@ def stack_targets(targets: list[Target]) -> Target:
     return Target(cat("pos"), cat("rot"), cat("q_ref"), cat("v_ref"))
 
 
-def servo_batch(
-    scenes: list[Scene], target: Target, ctrl: np.ndarray
-) -> tuple[np.ndarray, Target]:
+def servo_batch(scenes: list[Scene], target: Target, ctrl: np.ndarray) -> tuple[np.ndarray, Target]:
     """The servos' controls of B episodes over one period: ctrl [B, n_substeps, nu] (the
     period's controls held for ``hold``, `servo_controls` per episode for ``cubic``) and the
     target with the new joint references."""

@@ -868,59 +868,84 @@ def part_replay(bench: Bench, record: dict) -> None:
             bench.save()
 
 
+class EpisodePolicy:
+    """The actions of one C MuJoCo episode from the jitted single-episode policy, drawn as the
+    compiled loop draws them: a chunk every ``n_action_steps`` control steps from the last
+    ``n_obs_steps`` observations (the first repeated at the start), the chunk's key
+    ``fold_in(key, chunk)``, the ``grasped`` flag from the jaw opening and the controller's
+    target height against the flange's. Call it once per control step with that step's
+    observation and controller target; ``policy_s`` sums the time spent in the policy."""
+
+    def __init__(self, bench: Bench, env, key, switch, context):
+        config, self.params, self.normalizer, _ = bench.policy()
+        self.single = bench.predict()[0]
+        self.to, self.ta = config.n_obs_steps, config.n_action_steps
+        self.width, self.width_index = env.grasp_width, env.obs_layout.width
+        self.key, self.switch, self.context = key, switch, context
+        self.history = self.actions = None
+        self.policy_s = 0.0
+
+    def __call__(self, t: int, obs, target):
+        """The action [7] (float64) of control step ``t``."""
+        import jax.numpy as jnp
+        import numpy as np
+
+        from envs.tasks import outcomes as oc
+        from envs.tasks.base import OBS_FLANGE_Z
+
+        if self.history is None:
+            self.history = np.repeat(obs[None], self.to, 0)
+        else:
+            self.history = np.concatenate([self.history[1:], obs[None]])
+        if t % self.ta == 0:
+            opening = obs[self.width_index]
+            width = self.width
+            grasped = float(oc.MISS_RATIO * width <= opening <= width + oc.RELEASE_MARGIN)
+            tp = time.perf_counter()
+            chunk = self.single(
+                self.params,
+                self.normalizer,
+                jnp.asarray(self.history),
+                self.key,
+                t // self.ta,
+                self.switch,
+                self.context,
+                jnp.float32(grasped),
+                jnp.float32(target.pos[0, 2] - obs[OBS_FLANGE_Z]),
+            )
+            self.actions = np.asarray(chunk)[self.to - 1 : self.to - 1 + self.ta]
+            self.policy_s += time.perf_counter() - tp
+        return self.actions[t % self.ta].astype(np.float64)
+
+
 def part_sequential(bench: Bench, record: dict) -> None:
     import jax.numpy as jnp
     import mujoco
     import numpy as np
 
     from benchmarks.perf import cpu_reference as ref
-    from envs.tasks import outcomes as oc
-    from envs.tasks.base import OBS_FLANGE_Z
 
     plan = bench.plan
     env = bench.env_g0
     config, params, normalizer, _ = bench.policy()
     single, _ = bench.predict()
-    to, ta = config.n_obs_steps, config.n_action_steps
+    to = config.n_obs_steps
     scene = ref.Scene(env, env.mj_models[0], 0)
     switch = bench.switch(METHOD)
     context = _first(bench.contexts(np.zeros(1, np.int32)))
-    width = env.grasp_width
     steps = bench.episode_steps
     pos, yaw, keys = bench.starts(env, 0, plan.sequential_episodes)
 
     def episode(e: int) -> dict:
-        t_policy = t_physics = 0.0
-        key = keys[e]
+        t_physics = 0.0
+        policy = EpisodePolicy(bench, env, keys[e], switch, context)
         t0 = time.perf_counter()
         d = mujoco.MjData(scene.model)
         target = ref.reset(scene, d, pos[e], yaw[e])
-        history = None
-        actions = None
         for t in range(steps):
             arm = ref.arm_state([scene], [d])
             obs = ref.observe([scene], arm)[0]
-            history = np.repeat(obs[None], to, 0) if history is None else history
-            if t > 0:
-                history = np.concatenate([history[1:], obs[None]])
-            if t % ta == 0:
-                opening = obs[env.obs_layout.width]
-                grasped = float(oc.MISS_RATIO * width <= opening <= width + oc.RELEASE_MARGIN)
-                tp = time.perf_counter()
-                chunk = single(
-                    params,
-                    normalizer,
-                    jnp.asarray(history),
-                    key,
-                    t // ta,
-                    switch,
-                    context,
-                    jnp.float32(grasped),
-                    jnp.float32(target.pos[0, 2] - obs[OBS_FLANGE_Z]),
-                )
-                actions = np.asarray(chunk)[to - 1 : to - 1 + ta]
-                t_policy += time.perf_counter() - tp
-            a = actions[t % ta].astype(np.float64)[None]
+            a = policy(t, obs, target)[None]
             ctrl, target = ref.control([scene], arm, target, a[:, :6], a[:, 6])
             ctrl = ctrl[0]
             if scene.config.servo == "cubic":  # one reference row per substep
@@ -929,7 +954,7 @@ def part_sequential(bench: Bench, record: dict) -> None:
             ref.substeps(scene, d, ctrl)
             t_physics += time.perf_counter() - tp
         wall = time.perf_counter() - t0
-        return dict(wall_s=wall, policy_s=t_policy, physics_s=t_physics)
+        return dict(wall_s=wall, policy_s=policy.policy_s, physics_s=t_physics)
 
     # Compile the single-observation policy before timing.
     say = progress_printer("sequential")

@@ -1,14 +1,14 @@
 """Grasp outcomes of policy episodes under C MuJoCo, the judge between the two MJX backends.
 
-    python -m benchmarks.tools.c_outcomes [--method dp] [--episodes 100] [--seed 0]
-        [--policy DIR] [--out JSON]
+    python -m benchmarks.tools.c_outcomes [--method dp] [--gripper G0] [--episodes 100]
+        [--seed 0] [--policy DIR] [--iterations 100] [--ls-iterations 50] [--out JSON]
 
-Runs the first ``--episodes`` episodes of the pick_place sweep cell (Franka, G0, block,
-the shipped state policy; the sweep's keys, ``episode_keys(seed, 0, N)``, so episode i here
+Runs the first ``--episodes`` episodes of a pick_place sweep cell (Franka, block, a gripper
+of G0-G5, the shipped state policy; the sweep's keys, ``episode_keys(seed, 0, N)``, so episode i here
 starts where episode i of the sweep's cell starts and draws the same denoising noise) closed
 loop in C MuJoCo (float64): the numpy mirror of the controller and observation of
 `benchmarks.perf.cpu_reference`, the servos of the task's config, the policy jitted per chunk
-(`benchmarks.perf.throughput.Bench.predict`, the compiled loop's `constrained_predict`).
+(`benchmarks.perf.throughput.EpisodePolicy`, which the sequential peer runs too).
 
 Per episode, after every control step, it applies the grasp events of `envs.tasks.outcomes`
 to C MuJoCo's state:
@@ -123,20 +123,16 @@ def main(argv: list[str] | None = None) -> int:
         fail(f"{PROG}: error: {err}")
 
     import jax
-    import jax.numpy as jnp
     import mujoco
     import numpy as np
 
     from benchmarks.perf import cpu_reference as ref
     from envs.tasks import outcomes as oc
     from envs.tasks import pick_place as pp
-    from envs.tasks.base import OBS_FLANGE_Z
 
     bench = tp.Bench(plan)
     env = bench.env((args.gripper,))
-    config, params, normalizer, label = bench.policy()
-    single, _ = bench.predict()
-    to, ta = config.n_obs_steps, config.n_action_steps
+    label = bench.policy()[3]
     model = copy.deepcopy(env.mj_models[0])  # the loaded env's model stays as it is
     scene_solver = (int(model.opt.iterations), int(model.opt.ls_iterations))
     model.opt.iterations, model.opt.ls_iterations = args.iterations, args.ls_iterations
@@ -153,41 +149,23 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     t_start = time.perf_counter()
     for e in range(args.episodes):
+        policy = tp.EpisodePolicy(bench, env, keys[e], switch, context)
         d = mujoco.MjData(scene.model)
         target = ref.reset(scene, d, pos[e], yaw[e])
         z0 = float(d.qpos[qa + 2])
-        history = actions = None
         missed = lifted = None
+        arm = ref.arm_state([scene], [d])
         for t in range(steps):
-            arm = ref.arm_state([scene], [d])
             obs = ref.observe([scene], arm)[0]
-            history = np.repeat(obs[None], to, 0) if history is None else history
-            if t > 0:
-                history = np.concatenate([history[1:], obs[None]])
-            if t % ta == 0:
-                opening = obs[env.obs_layout.width]
-                grasped = float(oc.MISS_RATIO * width <= opening <= width + oc.RELEASE_MARGIN)
-                chunk = single(
-                    params,
-                    normalizer,
-                    jnp.asarray(history),
-                    keys[e],
-                    t // ta,
-                    switch,
-                    context,
-                    jnp.float32(grasped),
-                    jnp.float32(target.pos[0, 2] - obs[OBS_FLANGE_Z]),
-                )
-                actions = np.asarray(chunk)[to - 1 : to - 1 + ta]
-            target = ref.step(scene, d, target, actions[t % ta], arm)
+            target = ref.step(scene, d, target, policy(t, obs, target), arm)
             if not np.all(np.isfinite(d.qpos)):
                 break
-            mujoco.mj_forward(scene.model, d)
+            mujoco.mj_forward(scene.model, d)  # contacts and kinematics of the step's end
+            arm = ref.arm_state([scene], [d])
             left, right = pad_forces(scene, d)
             touch = left > oc.HOLD_FORCE or right > oc.HOLD_FORCE
             held = left > oc.HOLD_FORCE and right > oc.HOLD_FORCE
-            opening = float(ref.arm_state([scene], [d]).opening[0])
-            if missed is None and opening < oc.MISS_RATIO * width and not touch:
+            if missed is None and arm.opening[0] < oc.MISS_RATIO * width and not touch:
                 missed = t
             if lifted is None and held and float(d.qpos[qa + 2]) >= z0 + oc.LIFT_MIN:
                 lifted = t

@@ -32,9 +32,10 @@ settings, the rows and a summary (means over successes and over failures); ``--n
 keeps the raw traces (obs, actions, controller targets, qpos; [N, T, ...]). Every argument is
 checked before anything is compiled; a problem prints one line to stderr and exits with
 code 2. Runs on any backend; on CPU keep ``--episodes`` small (a few minutes for 16).
-``--solver-iterations`` / ``--ls-iterations`` replace the scene's constraint-solver iterations
-(5 and 8) with the JAX backend's physics (`benchmarks.perf.throughput.solver_variant`): a
-diagnosis of what the solver does to the cell's outcomes; the record says which it ran.
+``--solver-iterations`` sets the task config's ``solver_iterations`` (5 by default) and
+``--ls-iterations`` replaces the JAX backend's line-search iterations (8;
+`benchmarks.perf.throughput.solver_variant`): a diagnosis of what the solver does to the
+cell's outcomes; the record says which it ran.
 
 ``--mask-arm`` (point-cloud rows only) shows the policy clouds without the arm's links
 (``VisionConfig.mask_arm``), whatever it was trained with: a diagnosis of what the links in
@@ -133,8 +134,16 @@ def validate(args: argparse.Namespace) -> dict:
     ):
         if value is not None:
             check_range(flag, value, 1, 100, integer=True)
-    options = task_options(args.task, obj, platform_h=args.platform_h, max_steps=args.max_steps)
-    extra = parse_task_options("--option", args.option, ("object", "platform_h", "max_steps"))
+    options = task_options(
+        args.task,
+        obj,
+        platform_h=args.platform_h,
+        max_steps=args.max_steps,
+        solver_iterations=args.solver_iterations,
+    )
+    extra = parse_task_options(
+        "--option", args.option, ("object", "platform_h", "max_steps", "solver_iterations")
+    )
     try:
         config = make_config(args.task, **options, **extra)
     except ValueError as err:
@@ -183,12 +192,10 @@ def run_cell(args: argparse.Namespace, plan: dict) -> dict:
     from envs.unroll import episode_keys, episode_keys_split
 
     env = envs.load(args.task, robot=args.robot, gripper=[args.gripper], config=plan["config"])
-    if args.solver_iterations is not None or args.ls_iterations is not None:
+    if args.ls_iterations is not None:  # not a config field: the MJX model's, replaced
         from benchmarks.perf.throughput import solver_variant
 
-        env = solver_variant(
-            env, iterations=args.solver_iterations, ls_iterations=args.ls_iterations
-        )
+        env = solver_variant(env, ls_iterations=args.ls_iterations)
     policy_config, params, normalizer = plan.get("loaded") or checkpoint.load_policy(plan["policy"])
     run = ro.make_rollout(env, [(policy_config, normalizer)], record=ro.RECORDS)
     n = args.episodes

@@ -4,9 +4,9 @@
         [--seed 0] [--policy DIR] [--iterations 100] [--ls-iterations 50] [--out JSON]
 
 Runs the first ``--episodes`` episodes of a pick_place sweep cell (Franka, block, a gripper
-of G0-G5, the shipped state policy; the sweep's keys, ``episode_keys(seed, 0, N)``, so episode i here
-starts where episode i of the sweep's cell starts and draws the same denoising noise) closed
-loop in C MuJoCo (float64): the numpy mirror of the controller and observation of
+of G0-G5, the shipped state policy; the sweep's keys, ``episode_keys(seed, 0, N)``, so
+episode i here starts where episode i of the sweep's cell starts and draws the same denoising
+noise) closed loop in C MuJoCo (float64): the numpy mirror of the controller and observation of
 `benchmarks.perf.cpu_reference`, the servos of the task's config, the policy jitted per chunk
 (`benchmarks.perf.throughput.EpisodePolicy`, which the sequential peer runs too).
 
